@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# One-time set-up of a fresh machine: system libraries for headless MuJoCo rendering and video, then a
+# virtual environment inside the checkout with the package and its dev tools. Idempotent and quiet.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need_apt=()
+for lib in libEGL.so.1 libGL.so.1 libOSMesa.so.8; do
+  ldconfig -p | grep -q "$lib" || need_apt+=("$lib")
+done
+if [ ${#need_apt[@]} -gt 0 ] && command -v apt-get >/dev/null 2>&1; then
+  echo "[setup] installing system libraries for headless rendering (${need_apt[*]})"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq >/dev/null
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libegl1 libgl1 libosmesa6 libglx-mesa0 libegl-mesa0 >/dev/null
+fi
+
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null 2>&1 || PY=python3
+if [ ! -x .venv/bin/python ]; then
+  echo "[setup] creating .venv with $($PY --version)"
+  "$PY" -m venv .venv
+  .venv/bin/pip install -q --upgrade pip
+fi
+stamp=.venv/.installed
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  echo "[setup] installing traj2action and its dependencies into .venv"
+  .venv/bin/pip install -q -e '.[dev]'
+  touch "$stamp"
+fi

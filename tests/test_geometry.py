@@ -1,0 +1,45 @@
+import numpy as np
+import pytest
+
+from traj2action import geometry as g
+
+
+@pytest.fixture
+def quats():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(64, 4))
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def test_quat_matrix_round_trip(quats):
+    back = g.matrix_to_quat(g.quat_to_matrix(quats))
+    same_sign = np.where(quats[:, 3:4] < 0, -quats, quats)
+    np.testing.assert_allclose(back, same_sign, atol=1e-10)
+
+
+def test_axis_angle_round_trip(quats):
+    v = g.quat_to_axis_angle(quats)
+    assert np.all(np.linalg.norm(v, axis=-1) <= np.pi + 1e-9)
+    np.testing.assert_allclose(g.axis_angle_to_matrix(v), g.quat_to_matrix(quats), atol=1e-10)
+    np.testing.assert_allclose(g.quat_to_matrix(g.axis_angle_to_quat(v)), g.quat_to_matrix(quats), atol=1e-10)
+
+
+def test_golden_rotation_about_z():
+    q = g.axis_angle_to_quat(np.array([0, 0, np.pi / 2]))
+    np.testing.assert_allclose(q, [0, 0, np.sqrt(0.5), np.sqrt(0.5)], atol=1e-12)
+    np.testing.assert_allclose(g.quat_to_matrix(q) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+
+
+def test_pose_delta_inverts_apply_delta(quats):
+    rng = np.random.default_rng(1)
+    p0, p1 = rng.normal(size=(2, 64, 3))
+    d = g.pose_delta(p0, quats, p1, quats[::-1])
+    pos, quat = g.apply_delta(p0, quats, d)
+    np.testing.assert_allclose(pos, p1, atol=1e-12)
+    np.testing.assert_allclose(g.quat_to_matrix(quat), g.quat_to_matrix(quats[::-1]), atol=1e-9)
+
+
+def test_small_angles_are_stable():
+    v = np.array([1e-10, 0, 0])
+    np.testing.assert_allclose(g.axis_angle_to_matrix(v), np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(g.quat_to_axis_angle(g.axis_angle_to_quat(v)), v, atol=1e-15)
