@@ -5,14 +5,14 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 need_apt=()
-for lib in libEGL.so.1 libGL.so.1 libOSMesa.so.8; do
+for lib in libEGL.so.1 libGL.so.1 libEGL_mesa.so.0; do
   ldconfig -p | grep -q "$lib" || need_apt+=("$lib")
 done
 if [ ${#need_apt[@]} -gt 0 ] && command -v apt-get >/dev/null 2>&1; then
   echo "[setup] installing system libraries for headless rendering (${need_apt[*]})"
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   $SUDO apt-get update -qq >/dev/null
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libegl1 libgl1 libosmesa6 libglx-mesa0 libegl-mesa0 >/dev/null
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libegl1 libgl1 libglx-mesa0 libegl-mesa0 >/dev/null
 fi
 
 PY=${PYTHON:-python3.11}
