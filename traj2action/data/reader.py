@@ -431,13 +431,24 @@ class Dataset:
 
     def frames(self, key: str, k: int, indices=None) -> np.ndarray:
         """Decoded frames of camera ``key`` in episode ``k`` at ``indices`` (all when None): uint8 (N, H, W, 3)."""
-        frames = self.episode_frames(key, k)
         if indices is None:
-            return frames
-        idx = np.asarray(indices, dtype=np.int64)
-        if idx.size and (idx.min() < 0 or idx.max() >= len(frames)):
-            raise IndexError(f"{self.root}: frame indices out of range 0..{len(frames) - 1} for episode {k}")
-        return frames[idx]
+            return self.episode_frames(key, k)
+        n = self.episode_length(k)
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise IndexError(f"{self.root}: frame indices out of range 0..{n - 1} for episode {k}")
+        cached = self.cache.get((key, k))
+        if cached is not None:
+            return cached[idx]
+        h, w, _ = self.features.get(key, {"shape": [0, 0, 3]})["shape"]
+        if key not in self.video_keys or n * h * w * 3 <= self.cache.max_bytes // 4 or not idx.size:
+            return self.episode_frames(key, k)[idx]
+        # an episode too large to cache: decode just the span asked for (seek to the keyframe before it)
+        r = self._row(k)
+        t0 = float(r[f"videos/{key}/from_timestamp"])
+        lo, hi = int(idx.min()), int(idx.max()) + 1
+        span = decode_range(self.video_path(key, k), t0 + lo / self.fps, t0 + hi / self.fps, self.fps, key)
+        return span[idx - lo]
 
     # ------------------------------------------------------------------ summary
     def task_summary(self) -> list[dict[str, Any]]:
