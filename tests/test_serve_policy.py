@@ -1,0 +1,63 @@
+import numpy as np
+import pytest
+
+from traj2action import constants as C
+from traj2action.robot import control_loop as L
+from traj2action.robot.kinematic import KinematicRobot, KinematicRobotConfig
+from traj2action.serve.client import PolicyClient, ServerError
+from traj2action.serve.policy import InferenceConfig, load_policy_fn
+from traj2action.serve.server import BackgroundServer, PolicyServer, ServerConfig
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    import torch
+
+    from traj2action.model import MODEL_PRESETS, build_policy, required_stats, save_pretrained
+
+    cfg = MODEL_PRESETS["tiny"]
+    stats = {k: {"mean": [0.0] * n, "std": [0.01] * n} for k, n in required_stats(cfg).items()}
+    torch.manual_seed(0)
+    out = tmp_path_factory.mktemp("ckpt")
+    save_pretrained(build_policy(cfg, stats), out)
+    return out, cfg
+
+
+def obs_for(cfg, size=40):
+    return {
+        **{f"{C.IMAGE_PREFIX}{c}": np.full((size, size + 8, 3), 100, np.uint8) for c in cfg.cameras},
+        C.STATE: np.array([0.5, 0, 0.3, 1, 0, 0, 0, 0.08], np.float32),
+        C.TRAJECTORY_STATE: np.array([0.5, 0, 0.3], np.float32),
+        C.ENVIRONMENT_STATE: np.zeros(cfg.environment_state_dim, np.float32),
+        C.TASK: "pick up the water bottle",
+    }
+
+
+def test_checkpoint_policy_fn_is_deterministic_with_a_seed(checkpoint):
+    path, cfg = checkpoint
+    fn, meta, spec = load_policy_fn(path, InferenceConfig(seed=3))
+    a, b = fn(obs_for(cfg)), fn(obs_for(cfg))
+    assert a["action"].shape == (cfg.chunk, 7) and a["trajectory"].shape == (cfg.chunk, 3)
+    np.testing.assert_array_equal(a["action"], b["action"])
+    assert meta["action_horizon"] == cfg.chunk and meta["keys"]["reply"] == ["action", "trajectory"]
+    assert spec.environment_state_dim == cfg.environment_state_dim
+
+
+def test_served_checkpoint_drives_the_control_loop(checkpoint):
+    path, cfg = checkpoint
+    fn, meta, spec = load_policy_fn(path, InferenceConfig(seed=0))
+    expected = fn(obs_for(cfg))["action"]
+    server = PolicyServer(fn, meta, spec, ServerConfig(host="127.0.0.1", port=0))
+    with BackgroundServer(server) as port, PolicyClient(f"127.0.0.1:{port}") as client:
+        assert client.metadata == meta
+        np.testing.assert_allclose(client.infer(obs_for(cfg))["action"], expected, rtol=1e-5, atol=1e-6)
+        with pytest.raises(ServerError, match="environment_state"):
+            client.infer({k: v for k, v in obs_for(cfg).items() if k != C.ENVIRONMENT_STATE})
+
+        def remote(obs):
+            return client.infer({**obs, C.ENVIRONMENT_STATE: np.zeros(cfg.environment_state_dim, np.float32)})
+
+        robot = KinematicRobot(KinematicRobotConfig(image_size=32))
+        rec = L.run_episode(robot, remote, execute_steps=4, max_steps=8, realtime=False, task="t")
+    assert rec.stop_reason in (L.MAX_STEPS, L.UNSAFE_ACTION)
+    assert len(rec.chunks) >= 1 and rec.chunks[0].action.shape == (cfg.chunk, 7)
