@@ -44,7 +44,7 @@ def port():
 
 
 def test_codec_round_trip_and_matches_openpi_msgpack_numpy():
-    from openpi_client import msgpack_numpy
+    msgpack_numpy = pytest.importorskip("openpi_client.msgpack_numpy")
 
     obj = {"a": np.arange(12, dtype=np.float32).reshape(3, 4), "b": np.int64(5), "s": "x", "n": [1, 2.5]}
     ours = pack(obj)
@@ -85,9 +85,9 @@ def test_spec_names_every_bad_field():
 
 
 def test_stock_openpi_client_talks_to_our_server(port):
-    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    stock = pytest.importorskip("openpi_client.websocket_client_policy")  # installed with --no-deps
 
-    client = WebsocketClientPolicy(host="127.0.0.1", port=port)
+    client = stock.WebsocketClientPolicy(host="127.0.0.1", port=port)
     assert client.get_server_metadata() == METADATA
     out = client.infer(make_obs())
     assert out["action"].shape == (H, 7) and out["action"].dtype == np.float32
