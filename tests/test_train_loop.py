@@ -1,0 +1,137 @@
+"""Training loop: resume equals an uninterrupted run weight for weight; killed saves are never loaded."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from traj2action import constants as C
+from traj2action.config import ConfigError, override
+from traj2action.train import checkpoint as ck
+from traj2action.train.config import TRAIN_PRESETS
+from traj2action.train.data import TrainingData
+from traj2action.train.trainer import train
+
+
+class FakeSamples(torch.utils.data.Dataset):
+    """Deterministic samples in the contract's form for the tiny model (8-step chunks, 32 px images)."""
+
+    def __init__(self, n=12, chunk=8, size=32, env_dim=6):
+        self.n, self.chunk, self.size, self.env_dim = n, chunk, size, env_dim
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        g = np.random.default_rng(i)
+        human = i % 3 == 2
+        h = self.chunk
+        out = {
+            f"{C.IMAGE_PREFIX}{cam}": g.uniform(-1, 1, (3, self.size, self.size)).astype(np.float32)
+            for cam in C.CAMERAS
+        }
+        out.update({f"{C.IMAGE_MASK_PREFIX}{cam}": np.bool_(True) for cam in C.CAMERAS})
+        out[C.STATE] = np.zeros(8, np.float32) if human else g.normal(size=8).astype(np.float32)
+        out[C.TRAJECTORY_STATE] = g.normal(size=3).astype(np.float32)
+        out[C.ENVIRONMENT_STATE] = g.normal(size=self.env_dim).astype(np.float32)
+        out[C.ACTION] = np.zeros((h, 7), np.float32) if human else g.normal(size=(h, 7)).astype(np.float32)
+        out[C.ACTION_IS_PAD] = np.full(h, human)
+        out[C.TRAJECTORY] = g.normal(size=(h, 3)).astype(np.float32)
+        out[C.TRAJECTORY_IS_PAD] = np.arange(h) >= h - (i % 3)
+        out[C.HAS_ACTION] = np.bool_(not human)
+        out[C.TASK] = "pick up the water bottle"
+        return out
+
+
+def _stats():
+    def s(n):
+        return {"mean": [0.0] * n, "std": [1.0] * n}
+
+    return {
+        C.STATE: s(8),
+        C.ACTION: s(7),
+        C.TRAJECTORY_STATE: s(3),
+        C.TRAJECTORY: s(3),
+        C.ENVIRONMENT_STATE: s(6),
+    }
+
+
+def _data():
+    ds = FakeSamples()
+    return TrainingData(ds, torch.ones(len(ds)), _stats(), {"datasets": ["fake"], "tasks": ["pick"]})
+
+
+def _cfg(*extra):
+    return override(TRAIN_PRESETS["tiny"], ["steps=3", "save_every=1", "keep_checkpoints=0", *extra])
+
+
+def _weights(run, step):
+    return load_file(str(run / ck.CHECKPOINTS / ck.step_dir_name(step) / ck.PRETRAINED / "model.safetensors"))
+
+
+def test_resume_matches_uninterrupted_run(tmp_path):
+    straight = train(_cfg(), tmp_path / "a", _data(), progress=False)
+    assert straight.step == 3 and straight.resumed_from == 0
+    first = train(_cfg("steps=2"), tmp_path / "b", _data(), progress=False)
+    assert first.step == 2
+    resumed = train(_cfg(), tmp_path / "b", _data(), progress=False)
+    assert resumed.resumed_from == 2 and resumed.step == 3
+    a, b = _weights(tmp_path / "a", 3), _weights(tmp_path / "b", 3)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    # training actually moved the weights
+    w1 = _weights(tmp_path / "a", 1)
+    assert any(not torch.equal(w1[k], a[k]) for k in a)
+    info = json.loads((tmp_path / "b" / "run.json").read_text())
+    assert info["status"] == "finished" and [s["from_step"] for s in info["segments"]] == [0, 2]
+
+
+def test_rerun_of_finished_run_does_nothing(tmp_path):
+    train(_cfg("steps=1"), tmp_path / "r", _data(), progress=False)
+    again = train(_cfg("steps=1"), tmp_path / "r", _data(), progress=False)
+    assert again.resumed_from == 1 and again.wall_s == 0.0
+
+
+def test_resume_with_other_config_is_refused(tmp_path):
+    train(_cfg("steps=1"), tmp_path / "r", _data(), progress=False)
+    with pytest.raises(ConfigError, match=r"optim\.lr"):
+        train(_cfg("steps=2", "optim.lr=3e-4"), tmp_path / "r", _data(), progress=False)
+
+
+def test_killed_save_is_never_loaded(tmp_path, monkeypatch):
+    run = tmp_path / "r"
+    train(_cfg("steps=1"), run, _data(), progress=False)
+    real_save = torch.save
+
+    def dying_save(obj, path, *a, **k):
+        real_save(obj, path, *a, **k)
+        raise KeyboardInterrupt  # killed right after writing the training state
+
+    monkeypatch.setattr(ck.torch, "save", dying_save)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg("steps=2"), run, _data(), progress=False)
+    monkeypatch.undo()
+    assert [s for s, _ in ck.list_checkpoints(run)] == [1]
+    assert any(p.name.startswith(".tmp-") for p in (run / ck.CHECKPOINTS).iterdir())
+    resumed = train(_cfg("steps=2"), run, _data(), progress=False)
+    assert resumed.resumed_from == 1 and resumed.step == 2
+    assert not any(p.name.startswith(".tmp-") for p in (run / ck.CHECKPOINTS).iterdir())
+
+
+def test_truncated_checkpoint_is_refused(tmp_path):
+    run = tmp_path / "r"
+    train(_cfg("steps=1"), run, _data(), progress=False)
+    path = run / ck.CHECKPOINTS / ck.step_dir_name(1)
+    weights = path / ck.PRETRAINED / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    with pytest.raises(ck.CheckpointError, match=r"model\.safetensors"):
+        ck.verify_checkpoint(path)
+    assert ck.latest_checkpoint(run) is None
+    (path / ck.MARKER).unlink()
+    with pytest.raises(ck.CheckpointError, match="COMPLETE"):
+        ck.resolve_checkpoint(path)
+    with pytest.raises(ck.CheckpointError, match="not a checkpoint"):
+        ck.resolve_checkpoint(tmp_path)

@@ -1,0 +1,132 @@
+"""Training configs and the named training presets.
+
+A training preset names a model preset and fixes the optimiser, the schedule, the batch and the loader
+settings. ``traj2action train --preset P field=value ...`` overrides any field, nested ones included
+(``model.expert.depth=2``, ``optim.lr=3e-4``, ``data.human_ratio=0.5``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from traj2action.config import ConfigError, Registry, frozen
+from traj2action.model.config import MODEL_PRESETS, VARIANTS, ModelConfig
+
+
+@frozen
+class OptimConfig:
+    """AdamW as in the paper (pi0 fine-tuning settings)."""
+
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.95)
+    eps: float = 1e-8
+    weight_decay: float = 1e-10
+    grad_clip_norm: float = 1.0  # 0 disables clipping
+
+
+@frozen
+class ScheduleConfig:
+    """Linear warm-up to ``optim.lr``, then decay to ``min_lr`` over ``decay_steps``, then flat."""
+
+    warmup_steps: int = 1_000
+    decay_steps: int = 160_000
+    min_lr: float = 2.5e-6
+    kind: Literal["cosine", "linear"] = "cosine"
+
+
+@frozen
+class TrainConfig:
+    model: ModelConfig
+    optim: OptimConfig = OptimConfig()
+    schedule: ScheduleConfig = ScheduleConfig()
+    steps: int = 30_000  # optimiser steps; the run stops here (resuming with more steps continues it)
+    batch_size: int = 32  # global samples per optimiser step (all processes, all accumulation steps)
+    grad_accum: int = 1
+    mixed_precision: Literal["no", "bf16", "fp16"] = "bf16"
+    seed: int = 0
+    save_every: int = 1_000  # steps; the last step is always saved
+    keep_checkpoints: int = 2  # newest complete checkpoints kept (0 keeps all)
+    log_every: int = 10
+    log_with: tuple[str, ...] = ("tensorboard",)  # add "wandb" for Weights & Biases (optional extra)
+    num_workers: int = 0  # data-loader worker processes
+
+    def validate(self) -> TrainConfig:
+        self.model.validate()
+        for name in ("steps", "batch_size", "grad_accum", "save_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.batch_size % self.grad_accum:
+            raise ConfigError(
+                f"batch_size={self.batch_size} must be divisible by grad_accum={self.grad_accum}"
+            )
+        if self.optim.lr <= 0 or self.schedule.min_lr < 0 or self.schedule.min_lr > self.optim.lr:
+            raise ConfigError("need optim.lr > 0 and 0 <= schedule.min_lr <= optim.lr")
+        unknown = set(self.log_with) - {"tensorboard", "wandb"}
+        if unknown:
+            raise ConfigError(f"log_with: unknown trackers {sorted(unknown)}; known: tensorboard, wandb")
+        return self
+
+
+# Fields that may change between the first run and a resume without changing what is trained.
+RESUMABLE_FIELDS = ("steps", "save_every", "keep_checkpoints", "log_every", "log_with", "num_workers")
+
+
+def with_variant(cfg: TrainConfig, variant: str) -> TrainConfig:
+    if variant not in VARIANTS:
+        raise ConfigError(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, variant=variant))
+
+
+TRAIN_PRESETS: Registry = Registry("training")
+
+# The paper: pi0 base, batch 32, 1k warm-up, 160k cosine decay to 2.5e-6, frozen vision encoder.
+TRAIN_PRESETS.register(
+    "pi0",
+    TrainConfig(
+        model=dataclasses.replace(MODEL_PRESETS["pi0"], freeze_vision=True),
+        steps=30_000,
+        save_every=1_000,
+    ),
+)
+
+# Image policy trained from scratch in the simulation on this CPU: the schedule is the paper's shape
+# scaled to a few thousand steps.
+TRAIN_PRESETS.register(
+    "sim",
+    TrainConfig(
+        model=MODEL_PRESETS["small"],
+        optim=OptimConfig(lr=3e-4),
+        schedule=ScheduleConfig(warmup_steps=100, decay_steps=3_000, min_lr=1e-5),
+        steps=3_000,
+        save_every=500,
+        num_workers=1,
+    ),
+)
+
+# The same without images (environment-state tokens): the fast setting for the experiment suites.
+TRAIN_PRESETS.register(
+    "sim-state",
+    TrainConfig(
+        model=MODEL_PRESETS["small-state"],
+        optim=OptimConfig(lr=3e-4),
+        schedule=ScheduleConfig(warmup_steps=100, decay_steps=3_000, min_lr=1e-5),
+        steps=3_000,
+        save_every=500,
+    ),
+)
+
+# For tests: a handful of steps of the tiny model, full precision so results are exact.
+TRAIN_PRESETS.register(
+    "tiny",
+    TrainConfig(
+        model=MODEL_PRESETS["tiny"],
+        schedule=ScheduleConfig(warmup_steps=2, decay_steps=20, min_lr=1e-5),
+        steps=4,
+        batch_size=4,
+        mixed_precision="no",
+        save_every=2,
+        log_every=1,
+        log_with=(),
+    ),
+)
