@@ -12,7 +12,7 @@ def test_wilson_golden_values():
     lo, hi = wilson_interval(0, 50)
     assert lo == pytest.approx(0.0, abs=1e-12) and hi == pytest.approx(0.0713, abs=1e-4)
     assert wilson_interval(50, 50)[1] == 1.0
-    with pytest.raises(ValueError, match="trials"):
+    with pytest.raises(ValueError, match="at least one trial"):
         wilson_interval(0, 0)
     with pytest.raises(ValueError, match="successes"):
         wilson_interval(6, 5)
