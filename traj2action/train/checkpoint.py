@@ -7,6 +7,7 @@ Layout of a run directory::
         pretrained/                       the policy via traj2action.model.save_pretrained (weights, config, stats)
         training_state.pt                 optimiser, scheduler, RNG states, step, samples seen
         train_config.json                 copy of the run's TrainConfig
+        data.json                         the training datasets, their sizes and language tasks
         COMPLETE                          written last: JSON manifest of every file and its size
 
 A checkpoint is written into a hidden temporary folder beside its final place, every file is fsynced, the
@@ -31,6 +32,7 @@ CHECKPOINTS = "checkpoints"
 PRETRAINED = "pretrained"
 TRAINING_STATE = "training_state.pt"
 TRAIN_CONFIG = "train_config.json"
+DATA_SUMMARY = "data.json"  # datasets, sizes and language tasks the checkpoint was trained on
 MARKER = "COMPLETE"
 _STEP_DIR = re.compile(r"^step_(\d{6,})$")
 _TMP_PREFIX = ".tmp-"
@@ -74,10 +76,12 @@ def save_checkpoint(
     write_pretrained: Callable[[Path], None],
     training_state: dict[str, Any],
     config: dict,
+    extra_json: dict[str, Any] | None = None,
 ) -> Path:
     """Write checkpoint ``step`` of ``run_dir`` atomically; returns its final path.
 
-    ``write_pretrained(dir)`` writes the self-contained policy (weights, config, stats) into ``dir``.
+    ``write_pretrained(dir)`` writes the self-contained policy (weights, config, stats) into ``dir``;
+    ``extra_json`` maps file names to JSON-able objects stored beside it (e.g. the training data summary).
     """
     root = Path(run_dir) / CHECKPOINTS
     root.mkdir(parents=True, exist_ok=True)
@@ -89,6 +93,8 @@ def save_checkpoint(
     write_pretrained(tmp / PRETRAINED)
     torch.save(training_state, tmp / TRAINING_STATE)
     (tmp / TRAIN_CONFIG).write_text(json.dumps(config, indent=2) + "\n")
+    for name, obj in (extra_json or {}).items():
+        (tmp / name).write_text(json.dumps(obj, indent=2) + "\n")
     _fsync_tree(tmp)
     marker = {"step": step, "files": _manifest(tmp)}
     with open(tmp / MARKER, "w") as f:
@@ -190,3 +196,9 @@ def load_training_state(path: Path) -> dict[str, Any]:
 
 def load_train_config(path: Path) -> dict[str, Any]:
     return json.loads((Path(path) / TRAIN_CONFIG).read_text())
+
+
+def load_data_summary(path: Path) -> dict[str, Any]:
+    """The training-data summary of a checkpoint ({} for checkpoints saved without one)."""
+    f = Path(path) / DATA_SUMMARY
+    return json.loads(f.read_text()) if f.is_file() else {}

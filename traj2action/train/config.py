@@ -36,8 +36,21 @@ class ScheduleConfig:
 
 
 @frozen
+class DataConfig:
+    """How the training mixture is drawn. Image size, cameras, chunk length and whether images or the
+    environment state are loaded follow the model config, so they cannot disagree with it."""
+
+    human_ratio: float | None = None  # expected fraction of human samples; None: uniform over all frames
+    human_trajectory_fps: float = 30.0  # the paper's best setting: human 30 fps, robot 10 fps
+    robot_trajectory_fps: float = 10.0
+    robot_fps: float | None = None  # required action rate of robot datasets; None: theirs (all equal)
+    cache_mb: float = 512  # decoded-frame cache per dataset per worker
+
+
+@frozen
 class TrainConfig:
     model: ModelConfig
+    data: DataConfig = DataConfig()
     optim: OptimConfig = OptimConfig()
     schedule: ScheduleConfig = ScheduleConfig()
     steps: int = 30_000  # optimiser steps; the run stops here (resuming with more steps continues it)
@@ -62,6 +75,8 @@ class TrainConfig:
             )
         if self.optim.lr <= 0 or self.schedule.min_lr < 0 or self.schedule.min_lr > self.optim.lr:
             raise ConfigError("need optim.lr > 0 and 0 <= schedule.min_lr <= optim.lr")
+        if self.data.human_ratio is not None and not 0.0 <= self.data.human_ratio <= 1.0:
+            raise ConfigError(f"data.human_ratio must be in [0, 1], got {self.data.human_ratio}")
         unknown = set(self.log_with) - {"tensorboard", "wandb"}
         if unknown:
             raise ConfigError(f"log_with: unknown trackers {sorted(unknown)}; known: tensorboard, wandb")

@@ -4,12 +4,19 @@ normalisation stats, and a JSON summary (datasets, sizes, tasks) recorded with t
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch.utils.data import Dataset as TorchDataset
 from torch.utils.data import default_collate
+
+from traj2action import constants as C
+from traj2action.model.config import ModelConfig
+
+from .config import TrainConfig
 
 
 @dataclasses.dataclass
@@ -23,3 +30,105 @@ class TrainingData:
     def __post_init__(self):
         if len(self.weights) != len(self.dataset):
             raise ValueError(f"{len(self.weights)} sampling weights for {len(self.dataset)} samples")
+
+
+def _open(path: str | Path, cache_mb: float):
+    from traj2action.data import Dataset
+
+    return Dataset(path, cache_mb=cache_mb)
+
+
+def check_datasets(model: ModelConfig, robot: Sequence, human: Sequence) -> None:
+    """Every mismatch between the datasets and the model, as one clear error before any work starts."""
+    if not robot:
+        raise ValueError("training needs at least one robot dataset (--robot DIR)")
+    if human and model.variant == "baseline":
+        raise ValueError(
+            "variant 'baseline' (pi0) learns from robot data only and would ignore the human datasets; "
+            "drop --human, or use traj2action / naive_cotrain / shared_expert"
+        )
+    for role, datasets in (("robot", robot), ("human", human)):
+        for ds in datasets:
+            where = ds.root / "meta/info.json"
+            if ds.embodiment != role:
+                flag = "--human" if ds.embodiment == "human" else "--robot"
+                raise ValueError(
+                    f"{ds.root} is a {ds.embodiment} dataset but was passed as {role} data; use {flag}"
+                )
+            if ds.num_frames == 0 or ds.num_episodes == 0:
+                raise ValueError(f"{ds.root}: the dataset is empty (no episodes)")
+            if C.TRAJECTORY_STATE not in ds.features:
+                raise ValueError(f"{where}: feature {C.TRAJECTORY_STATE!r} is missing")
+            if model.use_images and not any(f"{C.IMAGE_PREFIX}{c}" in ds.camera_keys for c in model.cameras):
+                raise ValueError(
+                    f"{where}: none of the model's cameras {list(model.cameras)} is in the dataset "
+                    f"(it has {ds.camera_keys or 'no cameras'})"
+                )
+            if role != "robot":
+                continue
+            for key, dim in ((C.STATE, model.state_dim), (C.ACTION, model.action_dim)):
+                shape = ds.features[key]["shape"] if key in ds.features else None
+                if shape != [dim]:
+                    raise ValueError(f"{where}: feature {key!r} has shape {shape}, the model expects [{dim}]")
+            if model.environment_state_dim:
+                ft = ds.features.get(C.ENVIRONMENT_STATE)
+                dim = int(np.prod(ft["shape"])) if ft else None
+                if dim != model.environment_state_dim:
+                    raise ValueError(
+                        f"{where}: feature {C.ENVIRONMENT_STATE!r} has {dim or 'no'} dims, the model expects "
+                        f"{model.environment_state_dim} (set model.environment_state_dim, or use an image preset)"
+                    )
+
+
+def loader_config(cfg: TrainConfig):
+    """The data layer's LoaderConfig for this run: shapes from the model, mixing from ``cfg.data``."""
+    from traj2action.data.loader import LoaderConfig
+
+    m = cfg.model
+    return LoaderConfig(
+        image_size=m.vision.image_size,
+        cameras=tuple(m.cameras),
+        chunk_size=m.chunk,
+        human_trajectory_fps=cfg.data.human_trajectory_fps,
+        robot_trajectory_fps=cfg.data.robot_trajectory_fps,
+        human_ratio=cfg.data.human_ratio,
+        robot_fps=cfg.data.robot_fps,
+        images=m.use_images,
+        use_environment_state=m.environment_state_dim > 0,
+        cache_mb=cfg.data.cache_mb,
+        seed=cfg.seed,
+    )
+
+
+def build_training_data(
+    cfg: TrainConfig, robot: Sequence[str | Path], human: Sequence[str | Path] = ()
+) -> TrainingData:
+    """Open and check the datasets, compute the pooled stats, and build the sample mixture."""
+    from traj2action.data import compute_stats
+    from traj2action.data.loader import TrajectoryDataset
+
+    robot_ds = [_open(p, cfg.data.cache_mb) for p in robot]
+    human_ds = [_open(p, cfg.data.cache_mb) for p in human]
+    check_datasets(cfg.model, robot_ds, human_ds)
+    datasets = robot_ds + human_ds
+    samples = TrajectoryDataset(datasets, loader_config(cfg))
+    weights = torch.as_tensor(samples.sample_weights(cfg.data.human_ratio), dtype=torch.float64)
+    stats = compute_stats(datasets).to_dict()
+    tasks = sorted({t for ds in datasets for t in ds.tasks})
+    summary = {
+        "datasets": [
+            {
+                "root": str(Path(ds.root).resolve()),
+                "embodiment": ds.embodiment,
+                "episodes": ds.num_episodes,
+                "frames": ds.num_frames,
+                "fps": ds.fps,
+            }
+            for ds in datasets
+        ],
+        "tasks": tasks,
+        "robot_episodes": sum(ds.num_episodes for ds in robot_ds),
+        "human_episodes": sum(ds.num_episodes for ds in human_ds),
+        "samples": len(samples),
+    }
+    return TrainingData(samples, weights, stats, summary)

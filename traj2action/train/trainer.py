@@ -200,7 +200,12 @@ def train(
         if main:
             unwrapped = accelerator.unwrap_model(model).policy
             path = ck.save_checkpoint(
-                run_dir, step, lambda d: save_pretrained(unwrapped, d), training_state, to_dict(cfg)
+                run_dir,
+                step,
+                lambda d: save_pretrained(unwrapped, d),
+                training_state,
+                to_dict(cfg),
+                extra_json={ck.DATA_SUMMARY: dict(data.summary)},
             )
             ck.prune(run_dir, cfg.keep_checkpoints)
         accelerator.wait_for_everyone()
