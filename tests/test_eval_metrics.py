@@ -10,7 +10,7 @@ def test_wilson_golden_values():
     lo, hi = wilson_interval(38, 50)
     assert lo == pytest.approx(0.6259, abs=1e-4) and hi == pytest.approx(0.8570, abs=1e-4)
     lo, hi = wilson_interval(0, 50)
-    assert lo == pytest.approx(0.0, abs=1e-12) and hi == pytest.approx(0.0713, abs=1e-4)
+    assert lo == 0.0 and hi == pytest.approx(0.0713, abs=1e-4)
     assert wilson_interval(50, 50)[1] == 1.0
     with pytest.raises(ValueError, match="at least one trial"):
         wilson_interval(0, 0)

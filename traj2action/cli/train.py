@@ -53,10 +53,12 @@ def build_config(args: argparse.Namespace):
 def _run(args: argparse.Namespace) -> int:
     import json
 
-    from traj2action.train.data import build_training_data
+    from traj2action.train.data import build_training_data, fit_environment_state_dim
     from traj2action.train.trainer import train
 
     cfg = build_config(args)
+    if not any(o.startswith("model.environment_state_dim=") for o in args.overrides):
+        cfg = fit_environment_state_dim(cfg, [p for p in args.robot if (p / "meta/info.json").is_file()])
     data = build_training_data(cfg, args.robot, args.human)
     s = data.summary
     print(

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,7 +30,7 @@ class EvalConfig:
     trials: int = NUM_CONFIGS  # the first ``trials`` of the task's fixed configurations
     first_config: int = 0
     execute_steps: int = 10  # actions executed from each predicted chunk
-    max_steps: int = 450  # actions per trial (15 s at 30 Hz)
+    max_steps: int | None = None  # actions per trial; None: the task's time limit at control_hz
     control_hz: float = 30.0
     seed: int = 0  # trial k samples its flow-matching noise from seed + k
     videos: int = 3  # record the first ``videos`` trials
@@ -45,23 +46,26 @@ def trial_indices(cfg: EvalConfig) -> list[int]:
     return list(range(cfg.first_config, cfg.first_config + cfg.trials))
 
 
-class FrameRecorder:
-    """Wraps a robot so every observation after an action also renders one camera, for a trial video.
+class TrialRobot:
+    """Wraps the robot for one trial: renders only what is needed, and records a video if asked.
 
-    The control loop renders only when it predicts a new chunk; a video wants every control step, so only
-    recorded trials pay for the extra rendering.
+    The control loop asks for images only when it predicts a new chunk. A policy without images needs
+    none (``policy_images=False`` skips that rendering); a video wants every control step, so only
+    recorded trials (``video_camera`` set) pay for rendering after each action.
     """
 
-    def __init__(self, robot: Robot, camera: str):
-        self.robot, self.key = robot, f"{C.IMAGE_PREFIX}{camera}"
+    def __init__(self, robot: Robot, policy_images: bool = True, video_camera: str | None = None):
+        self.robot, self.policy_images = robot, policy_images
+        self.key = None if video_camera is None else f"{C.IMAGE_PREFIX}{video_camera}"
         self.frames: list[np.ndarray] = []
 
     def observe(self, render: bool = True) -> dict[str, Any]:
-        obs = self.robot.observe(render=True)
-        if self.key not in obs:
-            raise ValueError(f"cannot record a video of camera {self.key!r}: the robot has {sorted(obs)}")
-        if not render or not self.frames:  # a render=True call repeats the state of the step before it
-            self.frames.append(np.asarray(obs[self.key]))
+        obs = self.robot.observe(render=(render and self.policy_images) or self.key is not None)
+        if self.key is not None:
+            if self.key not in obs:
+                raise ValueError(f"cannot record a video of camera {self.key!r}: the robot has {sorted(obs)}")
+            if not render or not self.frames:  # a render=True call repeats the state of the step before it
+                self.frames.append(np.asarray(obs[self.key]))
         return obs
 
     def __getattr__(self, name: str) -> Any:
@@ -76,8 +80,13 @@ def run_trials(
     cfg: EvalConfig,
     reset_options: Callable[[int], Mapping[str, Any]] = lambda k: {"config_index": k},
     progress: bool = True,
+    policy_images: bool = True,
 ) -> tuple[list[dict[str, Any]], list[EpisodeRecord], dict[int, list[np.ndarray]]]:
     """Run the trials; returns per-trial JSON rows, the episode records, and video frames by trial."""
+    if cfg.max_steps is None:
+        raise ValueError(
+            "run_trials needs EvalConfig.max_steps (evaluate_checkpoint fills in the task's limit)"
+        )
     loop = LoopConfig(
         control_hz=cfg.control_hz, execute_steps=cfg.execute_steps, max_steps=cfg.max_steps, realtime=False
     )
@@ -88,10 +97,10 @@ def run_trials(
     for n, k in enumerate(bar):
         torch.manual_seed(cfg.seed + k)
         robot.reset(**reset_options(k))
-        target: Any = FrameRecorder(robot, cfg.video_camera) if n < cfg.videos else robot
+        target = TrialRobot(robot, policy_images, cfg.video_camera if n < cfg.videos else None)
         t0 = time.monotonic()
         record = run_episode(target, policy_fn, loop, task=task)
-        if isinstance(target, FrameRecorder):
+        if target.frames:
             videos[k] = target.frames
         row = {"config_index": k, **record.summary(), "wall_s": time.monotonic() - t0}
         rows.append(row)
@@ -104,3 +113,112 @@ def run_trials(
 def summary_of(rows: Sequence[Mapping[str, Any]], metric: str) -> dict[str, Any]:
     waypoints = [r.get("waypoints") or 0 for r in rows] if metric == "task_progress" else None
     return summarise(metric, [bool(r["success"]) for r in rows], waypoints)
+
+
+def task_metric(task: str) -> str:
+    """'task_progress' for the long-horizon tasks scored over waypoints (SRP, SPC), else 'success_rate'."""
+    from traj2action.sim import get_task
+
+    return "task_progress" if get_task(task).num_waypoints > 0 else "success_rate"
+
+
+def check_trained_for(
+    task: str, trials: Sequence[int], trained_tasks: Sequence[str] | None, source: str
+) -> None:
+    """Refuse to evaluate a checkpoint on a task none of whose trial prompts it was trained on."""
+    from traj2action.sim import eval_configs, get_task
+
+    if not trained_tasks:
+        return
+    t = get_task(task)
+    configs = eval_configs(task)
+    prompts = sorted({t.text(configs[k]) for k in trials})
+    if not set(prompts) & set(trained_tasks):
+        raise ValueError(
+            f"{source} was trained on tasks {sorted(trained_tasks)}, not on task {task!r} "
+            f"(its prompts: {prompts})"
+        )
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    task: str,
+    out_dir: str | Path,
+    cfg: EvalConfig | None = None,
+    progress: bool = True,
+    make_robot: Callable[..., Robot] | None = None,
+) -> dict[str, Any]:
+    """Evaluate a checkpoint (or a run's latest) on ``task``; write the report, videos and plot to ``out_dir``.
+
+    Everything that can be checked is checked before the first trial: the checkpoint is complete, the task
+    exists, and the checkpoint was trained on it.
+    """
+    import dataclasses
+
+    from traj2action.serve.policy import InferenceConfig, make_policy_fn
+    from traj2action.sim import get_task
+    from traj2action.train import checkpoint as ck
+
+    from .report import REPORT, plot_trajectories, write_json, write_videos
+
+    cfg = cfg or EvalConfig()
+    path = ck.resolve_checkpoint(Path(checkpoint))
+    sim_task = get_task(task)  # unknown names fail here, listing the tasks
+    if cfg.max_steps is None:
+        cfg = dataclasses.replace(cfg, max_steps=round(sim_task.max_seconds * cfg.control_hz))
+    trials = trial_indices(cfg)
+    summary_in = ck.load_data_summary(path)
+    check_trained_for(task, trials, summary_in.get("tasks"), str(path))
+    policy = load_policy(path)
+    mcfg = policy.cfg
+    robot = (make_robot or make_sim_robot)(task, mcfg.vision.image_size, cfg.control_hz)
+    fn = make_policy_fn(policy, InferenceConfig())
+    metric = task_metric(task)
+    t0 = time.monotonic()
+    robot.connect()
+    try:
+        rows, records, videos = run_trials(
+            robot, fn, task, metric, cfg, progress=progress, policy_images=mcfg.use_images
+        )
+    finally:
+        robot.disconnect()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    video_paths = write_videos(out, videos, fps=cfg.control_hz)
+    shown = list(range(min(3, len(records))))
+    plot_trajectories(
+        out / "trajectories.png",
+        [records[i] for i in shown],
+        [rows[i]["config_index"] for i in shown],
+        f"{task.upper()} - {mcfg.variant} - {path.name}",
+    )
+    report = {
+        "checkpoint": str(path),
+        "task": task,
+        "variant": mcfg.variant,
+        "config": dataclasses.asdict(cfg),
+        "summary": summary_of(rows, metric),
+        "trials": rows,
+        "videos": video_paths,
+        "plot": "trajectories.png",
+        "wall_s": time.monotonic() - t0,
+    }
+    write_json(out / REPORT, report)
+    return report
+
+
+def load_policy(checkpoint: Path):
+    """The policy of a training checkpoint (its ``pretrained/`` folder) or of a bare save_pretrained folder."""
+    from traj2action.model.checkpoint import load_pretrained
+    from traj2action.train import checkpoint as ck
+
+    folder = checkpoint / ck.PRETRAINED
+    return load_pretrained(folder if folder.is_dir() else checkpoint)
+
+
+def make_sim_robot(task: str, image_size: int, control_hz: float) -> Robot:
+    """The simulated Franka of ``traj2action.robot.sim`` on ``task``."""
+    from traj2action.robot.config import SimRobotConfig
+    from traj2action.robot.sim import SimRobot
+
+    return SimRobot(SimRobotConfig(task=task, image_size=image_size, control_hz=control_hz))

@@ -26,7 +26,7 @@ def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tu
     denom = 1 + z * z / trials
     centre = (p + z * z / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    return round(max(0.0, centre - half), 6), round(min(1.0, centre + half), 6)
 
 
 def t_interval(values: Sequence[float], confidence: float = 0.95, lo: float = 0.0, hi: float = 1.0):
@@ -39,7 +39,7 @@ def t_interval(values: Sequence[float], confidence: float = 0.95, lo: float = 0.
         return mean, mean
     var = sum((v - mean) ** 2 for v in values) / (n - 1)
     half = float(sps.t.ppf(0.5 + confidence / 2, n - 1)) * math.sqrt(var / n)
-    return max(lo, mean - half), min(hi, mean + half)
+    return round(max(lo, mean - half), 6), round(min(hi, mean + half), 6)
 
 
 def summarise(metric: str, successes: Sequence[bool], waypoints: Sequence[int] | None = None) -> dict:

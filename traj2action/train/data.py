@@ -80,6 +80,23 @@ def check_datasets(model: ModelConfig, robot: Sequence, human: Sequence) -> None
                     )
 
 
+def fit_environment_state_dim(cfg: TrainConfig, robot: Sequence[str | Path]) -> TrainConfig:
+    """Size the model's environment-state input from the robot datasets (it differs per task: 7 numbers
+    per object). Only for models that read it; datasets that disagree are left to :func:`check_datasets`."""
+    from traj2action.data.reader import load_info
+
+    if cfg.model.environment_state_dim <= 0:
+        return cfg
+    dims = set()
+    for root in robot:
+        ft = load_info(root).get("features", {}).get(C.ENVIRONMENT_STATE)
+        dims.add(int(np.prod(ft["shape"])) if ft else 0)
+    if len(dims) != 1 or 0 in dims:
+        return cfg
+    model = dataclasses.replace(cfg.model, environment_state_dim=dims.pop())
+    return dataclasses.replace(cfg, model=model)
+
+
 def loader_config(cfg: TrainConfig):
     """The data layer's LoaderConfig for this run: shapes from the model, mixing from ``cfg.data``."""
     from traj2action.data.loader import LoaderConfig

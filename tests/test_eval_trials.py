@@ -1,0 +1,87 @@
+"""Evaluation through the control loop: a scripted policy's known success is reproduced, gripper
+commands go through hysteresis, and the report, plot and videos are written."""
+
+import json
+
+import numpy as np
+import pytest
+
+from traj2action import constants as C
+from traj2action.eval.evaluate import EvalConfig, check_trained_for, run_trials, summary_of, trial_indices
+from traj2action.eval.report import plot_trajectories, write_json, write_videos
+from traj2action.robot.kinematic import KinematicRobot, KinematicRobotConfig
+
+GOAL = np.array([0.5, 0.0, 0.3])
+STEP = 0.005  # m per action
+H = 10
+
+
+def scripted_policy(obs):
+    """Moves STEP towards GOAL along x per action; plans the straight line; gripper in the dead band."""
+    pos = np.asarray(obs[C.STATE][:3], dtype=np.float64)
+    actions = np.zeros((H, 7))
+    actions[:, 0] = np.sign(GOAL[0] - pos[0]) * STEP
+    actions[:, 6] = 0.5
+    plan = pos + np.cumsum(actions[:, :3], axis=0)
+    return {C.ACTION: actions, C.TRAJECTORY: plan}
+
+
+def _robot():
+    return KinematicRobot(KinematicRobotConfig(goal_position=tuple(GOAL), goal_radius_m=0.02, image_size=16))
+
+
+def _start(k):
+    return {"start_position": GOAL - np.array([0.025 * k, 0.0, 0.0])}
+
+
+def test_scripted_policy_success_is_reproduced(tmp_path):
+    # 20 actions of 5 mm reach 0.1 m + the 0.02 m radius: starts 0, 25, .., 100 mm away succeed (k = 0..4),
+    # 125 mm and beyond fail: exactly 5 of 10.
+    cfg = EvalConfig(trials=10, max_steps=20, execute_steps=H, videos=2)
+    rows, records, videos = run_trials(
+        _robot(), scripted_policy, "reach", "success_rate", cfg, _start, progress=False
+    )
+    assert [r["success"] for r in rows] == [True] * 5 + [False] * 5
+    assert [r["stop_reason"] for r in rows[4:6]] == ["success", "max_steps"]
+    summary = summary_of(rows, "success_rate")
+    assert summary["successes"] == 5 and summary["trials"] == 10
+    lo, hi = summary["score_ci95"]
+    assert lo < 0.5 < hi
+    # the videos hold one frame per executed step plus the first observation
+    assert sorted(videos) == [0, 1] and len(videos[1]) == len(records[1].sent) + 1
+    # evaluation is deterministic
+    again, _, _ = run_trials(_robot(), scripted_policy, "reach", "success_rate", cfg, _start, progress=False)
+    timing = ("wall_s", "duration_s", "median_latency_s")
+    assert [{k: v for k, v in r.items() if k not in timing} for r in again] == [
+        {k: v for k, v in r.items() if k not in timing} for r in rows
+    ]
+
+    write_videos(tmp_path, videos, fps=30)
+    assert (tmp_path / "videos" / "trial_00.mp4").stat().st_size > 0
+    plot_trajectories(tmp_path / "plot.png", records[:2], [0, 1], "reach")
+    assert (tmp_path / "plot.png").stat().st_size > 10_000
+    write_json(tmp_path / "report.json", {"summary": summary, "trials": rows, "x": np.float32(1.5)})
+    assert json.loads((tmp_path / "report.json").read_text())["summary"]["successes"] == 5
+
+
+def test_gripper_commands_go_through_hysteresis():
+    commands = iter([0.5, 0.97, 0.5, 0.0, -0.5, -0.97, 0.3])
+
+    def policy(obs):
+        a = np.zeros((1, 7))
+        a[0, 6] = next(commands)
+        return {C.ACTION: a}
+
+    cfg = EvalConfig(trials=1, max_steps=7, execute_steps=1, videos=0)
+    robot = KinematicRobot(KinematicRobotConfig(image_size=16))  # no goal: never succeeds
+    _, records, _ = run_trials(robot, policy, "reach", "success_rate", cfg, lambda k: {}, progress=False)
+    assert records[0].sent[:, 6].tolist() == [-1, 1, 1, 1, 1, -1, -1]
+
+
+def test_trial_range_and_untrained_task_are_refused():
+    assert trial_indices(EvalConfig(trials=3, first_config=47)) == [47, 48, 49]
+    with pytest.raises(ValueError, match="outside the 50"):
+        trial_indices(EvalConfig(trials=5, first_config=48))
+    with pytest.raises(ValueError, match="not on task 'srp'"):
+        check_trained_for("srp", [0, 1], ["pick up the water bottle"], "ckpt")
+    check_trained_for("srp", [0], None, "ckpt")  # checkpoints without a data summary are not refused
