@@ -343,12 +343,13 @@ def record_human_sim(
     notify = on_event or (lambda name, info: None)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    save_calibration(out / "calibration.json", rig.calibration(), extra={"source": "simulation"})
     summary = RecordSummary([], 0, "max_episodes", None, [], [])
     rng = np.random.default_rng(seed)
     max_frames = round(cfg.max_episode_s * cfg.fps)
     while len(summary.saved) < episodes:
         rig.reset(int(rng.integers(2**31)))
+        if not (out / "calibration.json").exists():
+            save_calibration(out / "calibration.json", rig.calibration(), extra={"source": "simulation"})
         root = _session_dir(out)
         writer = SessionWriter(root, _meta(cfg, rig.task_text, 0.0, 0.0))
         truth: dict[str, list] = {"endpoint": [], "keypoints_3d": []}
