@@ -9,6 +9,7 @@ index, middle, ring, pinky (16-20). The endpoint is the midpoint of keypoints 16
 from __future__ import annotations
 
 import io
+import itertools
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -205,20 +206,21 @@ def axis_angle_to_matrix(aa: torch.Tensor) -> torch.Tensor:
     return eye + s * k + (1 - c) * (k @ k)
 
 
-def _chain_steps(parents: np.ndarray) -> tuple[list[tuple[torch.Tensor, ...]], torch.Tensor]:
-    """Per tree depth: (joints, their parents, the parents' positions among the joints done so far), and the
-    permutation back to joint order."""
+def _depth_order(parents: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int, np.ndarray | None]]]:
+    """Joints sorted by tree depth, and per depth the (start, end) slice of that order plus the parents'
+    positions within the previous depth (None where no gather is needed: one parent, or the same order)."""
     depth = np.zeros(len(parents), dtype=np.int64)
     for j in range(1, len(parents)):
         depth[j] = depth[parents[j]] + 1
-    order, steps = [0], []
-    for d in range(1, depth.max() + 1):
-        idx = np.flatnonzero(depth == d)
-        par = parents[idx]
-        par_pos = [order.index(int(p)) for p in par]
-        steps.append(tuple(torch.as_tensor(np.asarray(a), dtype=torch.long) for a in (idx, par, par_pos)))
-        order += idx.tolist()
-    return steps, torch.as_tensor(np.argsort(order), dtype=torch.long)
+    groups = [np.flatnonzero(depth == d) for d in range(depth.max() + 1)]
+    order = np.concatenate(groups)
+    levels, start = [], 1
+    for prev, group in itertools.pairwise(groups):
+        pos = np.array([int(np.flatnonzero(prev == parents[j])[0]) for j in group])
+        same = len(prev) == 1 or (len(prev) == len(group) and np.array_equal(pos, np.arange(len(group))))
+        levels.append((start, start + len(group), None if same else pos))
+        start += len(group)
+    return order, levels
 
 
 class ManoLayer(nn.Module):
@@ -226,62 +228,88 @@ class ManoLayer(nn.Module):
 
     ``hand_pose`` (B, 45) is relative to ``hands_mean`` unless ``flat_hand_mean`` (as in the MANO release
     and smplx), so zeros are the mean (neutral) pose. All outputs are in metres, model frame + ``transl``.
+    Internally joints are kept in tree-depth order, so the kinematic chain is one batched step per depth.
     """
 
     def __init__(self, model: ManoModel, flat_hand_mean: bool = False, dtype: torch.dtype = torch.float32):
         super().__init__()
         self.source = model.source
-        self.parents = model.parents
-        self._steps, self._inverse = _chain_steps(model.parents)
+        self.faces = model.f
+        self.num_betas = model.shapedirs.shape[2]
+        order, self._levels = _depth_order(model.parents)
+        self._order = torch.as_tensor(order)
+        self._inverse = torch.as_tensor(np.argsort(order))
+        pos_in_order = np.argsort(order)
+        self._parent_pos = torch.as_tensor(pos_in_order[model.parents[order[1:]]])  # (15,) into the order
+        # posedirs rows belong to joints 1..15 (9 each); reorder the row blocks to the depth order.
+        rows = np.concatenate([9 * (j - 1) + np.arange(9) for j in order[1:]])
         tips = list(TIP_VERTEX_IDS)
         t = lambda a: torch.as_tensor(np.asarray(a), dtype=dtype)  # noqa: E731
-        num_betas = model.shapedirs.shape[2]
         posedirs = model.posedirs.reshape(-1, model.posedirs.shape[2]).T  # (135, V*3)
         self.register_buffer("v_template", t(model.v_template))  # (V, 3)
         self.register_buffer("shapedirs", t(model.shapedirs))  # (V, 3, S)
-        self.register_buffer("posedirs", t(posedirs))  # (135, V*3)
-        self.register_buffer("J_regressor", t(model.J_regressor))  # (16, V)
-        self.register_buffer("weights", t(model.weights))  # (V, 16)
+        self.register_buffer("posedirs", t(posedirs[rows]))  # (135, V*3), depth order
+        self.register_buffer("J_regressor", t(model.J_regressor[order]))  # (16, V), depth order
+        self.register_buffer("weights", t(model.weights[:, order]))  # (V, 16), depth order
         mean = np.zeros(45) if flat_hand_mean else model.hands_mean
-        self.register_buffer("pose_mean", t(mean))  # (45,)
+        self.register_buffer("pose_mean", t(np.concatenate([np.zeros(3), mean])))  # (48,)
         self.register_buffer("hands_components", t(model.hands_components))  # (45, 45)
-        # Fast path: the joint regressor applied to the template and to each shape direction.
-        self.register_buffer("J_template", t(model.J_regressor @ model.v_template))  # (16, 3)
-        self.register_buffer("J_shapedirs", t(np.einsum("jv,vcs->jcs", model.J_regressor, model.shapedirs)))
+        self.register_buffer("eye", t(np.eye(3)))
+        # Fast path: the joint regressor applied to the template and to each shape direction, and the
+        # five tip vertices with their own blend shapes and skinning weights.
+        j_template = model.J_regressor @ model.v_template  # (16, 3)
+        self.register_buffer("J_template", t(j_template))  # (16, 3) MANO order
+        self.register_buffer("J_rest", t(j_template[order]))  # (16, 3) depth order
+        self.register_buffer(
+            "J_shapedirs", t(np.einsum("jv,vcs->jcs", model.J_regressor[order], model.shapedirs))
+        )
         self.register_buffer("tip_template", t(model.v_template[tips]))  # (5, 3)
         self.register_buffer("tip_shapedirs", t(model.shapedirs[tips]))  # (5, 3, S)
-        self.register_buffer(
-            "tip_posedirs", t(model.posedirs[tips].reshape(-1, posedirs.shape[0]).T)
-        )  # (135, 15)
-        self.register_buffer("tip_weights", t(model.weights[tips]))  # (5, 16)
-        self.num_betas = num_betas
-        self.faces = model.f
+        self.register_buffer("tip_posedirs", t(posedirs[rows].reshape(135, -1, 3)[:, tips].reshape(135, -1)))
+        self.register_buffer("tip_weights", t(model.weights[tips][:, order]))  # (5, 16), depth order
 
-    def _rotations(self, global_orient: torch.Tensor, hand_pose: torch.Tensor) -> torch.Tensor:
-        """(B, 3), (B, 45) -> (B, 16, 3, 3) local joint rotations."""
-        full = torch.cat([global_orient, hand_pose + self.pose_mean], dim=-1)  # (B, 48)
-        return axis_angle_to_matrix(full.reshape(-1, NUM_JOINTS, 3))
+    def _rotations(self, full_pose: torch.Tensor) -> torch.Tensor:
+        """(B, 48) [global_orient, hand_pose] -> (B, 16, 3, 3) local rotations in depth order."""
+        aa = (full_pose + self.pose_mean).reshape(-1, NUM_JOINTS, 3)[:, self._order]
+        return axis_angle_to_matrix(aa)
 
     def _chain(self, rot: torch.Tensor, joints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Local rotations (B, 16, 3, 3), rest joints (B, 16, 3) -> world rotations and posed joints (B, 16, 3).
+        """Depth-ordered local rotations (B, 16, 3, 3) and rest joints (B|1, 16, 3) -> world rotations
+        (B, 16, 3, 3) and posed joints (B, 16, 3), depth order."""
+        rel = torch.cat([joints[:, :1], joints[:, 1:] - joints[:, self._parent_pos]], dim=1)
+        world_r, world_t = [rot[:, :1]], [rel[:, :1].expand(rot.shape[0], -1, -1)]
+        for start, end, parent in self._levels:
+            rp, tp = world_r[-1], world_t[-1]
+            if parent is not None:
+                rp, tp = rp[:, parent], tp[:, parent]
+            world_r.append(rp @ rot[:, start:end])
+            world_t.append((rp @ rel[:, start:end, :, None])[..., 0] + tp)
+        return torch.cat(world_r, dim=1), torch.cat(world_t, dim=1)
 
-        Joints of one tree depth are composed together, so the chain costs one batched step per depth."""
-        world_r, world_t = rot[:, :1], joints[:, :1]  # joints in the order of self._order
-        for idx, par, par_pos in self._steps:
-            rp, tp = world_r[:, par_pos], world_t[:, par_pos]
-            rel = joints[:, idx] - joints[:, par]  # (B, n, 3)
-            world_r = torch.cat([world_r, rp @ rot[:, idx]], dim=1)
-            world_t = torch.cat([world_t, (rp @ rel[..., None])[..., 0] + tp], dim=1)
-        return world_r[:, self._inverse], world_t[:, self._inverse]
-
-    def _rest(self, betas: torch.Tensor | None, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rest joints (B, 16, 3) and rest tip vertices (B, 5, 3) for the given shape."""
+    def _rest(self, betas: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rest joints (B|1, 16, 3), depth order, and rest tip vertices (B|1, 5, 3) for the given shape."""
         if betas is None:
-            return self.J_template.expand(batch, -1, -1), self.tip_template.expand(batch, -1, -1)
+            return self.J_rest[None], self.tip_template[None]
         b = betas[:, : self.num_betas]
-        j = self.J_template + torch.einsum("jcs,bs->bjc", self.J_shapedirs[..., : b.shape[1]], b)
+        j = self.J_rest + torch.einsum("jcs,bs->bjc", self.J_shapedirs[..., : b.shape[1]], b)
         tips = self.tip_template + torch.einsum("vcs,bs->bvc", self.tip_shapedirs[..., : b.shape[1]], b)
         return j, tips
+
+    def keypoints_full(
+        self, full_pose: torch.Tensor, transl: torch.Tensor | None = None, betas: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(B, 48) [global_orient, hand_pose], (B, 3), (B, S) -> (B, 21, 3), skinning only the five tips."""
+        batch = full_pose.shape[0]
+        rot = self._rotations(full_pose)
+        j_rest, tip_rest = self._rest(betas)
+        world_r, joints = self._chain(rot, j_rest)
+        pose_feature = (rot[:, 1:] - self.eye).reshape(batch, -1)  # (B, 135)
+        tip_posed = tip_rest + (pose_feature @ self.tip_posedirs).reshape(batch, -1, 3)
+        skin_t = joints - (world_r @ j_rest[..., None])[..., 0]  # (B, 16, 3)
+        tr = torch.einsum("vj,bjkl->bvkl", self.tip_weights, world_r)  # (B, 5, 3, 3)
+        tips = (tr @ tip_posed[..., None])[..., 0] + self.tip_weights @ skin_t
+        out = torch.cat([joints[:, self._inverse], tips], dim=1)
+        return out if transl is None else out + transl[:, None]
 
     def keypoints(
         self,
@@ -290,19 +318,8 @@ class ManoLayer(nn.Module):
         transl: torch.Tensor | None = None,
         betas: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """(B, 3), (B, 45), (B, 3), (B, S) -> (B, 21, 3), skinning only the five tip vertices."""
-        batch = global_orient.shape[0]
-        rot = self._rotations(global_orient, hand_pose)
-        j_rest, tip_rest = self._rest(betas, batch)
-        world_r, joints = self._chain(rot, j_rest)
-        pose_feature = (rot[:, 1:] - torch.eye(3, dtype=rot.dtype)).reshape(batch, -1)  # (B, 135)
-        tip_posed = tip_rest + (pose_feature @ self.tip_posedirs).reshape(batch, -1, 3)
-        skin_t = joints - (world_r @ j_rest[..., None])[..., 0]  # (B, 16, 3)
-        tr = torch.einsum("vj,bjkl->bvkl", self.tip_weights, world_r)  # (B, 5, 3, 3)
-        tt = self.tip_weights @ skin_t  # (B, 5, 3)
-        tips = (tr @ tip_posed[..., None])[..., 0] + tt
-        out = torch.cat([joints, tips], dim=1)
-        return out if transl is None else out + transl[:, None]
+        """(B, 3), (B, 45), (B, 3), (B, S) -> (B, 21, 3) without the mesh."""
+        return self.keypoints_full(torch.cat([global_orient, hand_pose], dim=-1), transl, betas)
 
     def forward(
         self,
@@ -313,19 +330,19 @@ class ManoLayer(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Full mesh: -> vertices (B, V, 3), keypoints (B, 21, 3)."""
         batch = global_orient.shape[0]
-        rot = self._rotations(global_orient, hand_pose)
+        rot = self._rotations(torch.cat([global_orient, hand_pose], dim=-1))
         v = self.v_template.expand(batch, -1, -1)
         if betas is not None:
             b = betas[:, : self.num_betas]
             v = v + torch.einsum("vcs,bs->bvc", self.shapedirs[..., : b.shape[1]], b)
-        j_rest = self.J_regressor @ v  # (B, 16, 3)
+        j_rest = self.J_regressor @ v  # (B, 16, 3) depth order
         world_r, joints = self._chain(rot, j_rest)
-        pose_feature = (rot[:, 1:] - torch.eye(3, dtype=rot.dtype)).reshape(batch, -1)
+        pose_feature = (rot[:, 1:] - self.eye).reshape(batch, -1)
         v_posed = v + (pose_feature @ self.posedirs).reshape(batch, -1, 3)
         skin_t = joints - (world_r @ j_rest[..., None])[..., 0]
         tr = torch.einsum("vj,bjkl->bvkl", self.weights, world_r)
         verts = (tr @ v_posed[..., None])[..., 0] + self.weights @ skin_t
-        kp = torch.cat([joints, verts[:, list(TIP_VERTEX_IDS)]], dim=1)
+        kp = torch.cat([joints[:, self._inverse], verts[:, list(TIP_VERTEX_IDS)]], dim=1)
         if transl is not None:
             verts, kp = verts + transl[:, None], kp + transl[:, None]
         return verts, kp
