@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from traj2action.model.layers import GemmaStack, rope
+from traj2action.model.layers import GemmaStack, rope, rope_tables
 
 KVCache = list[tuple[Tensor, Tensor]]  # per layer: keys, values (B, kv_heads, L_prefix, head_dim), roped
 
@@ -33,18 +33,17 @@ def mot_forward(
     lengths = [x.shape[1] for x in xs]
     b = xs[0].shape[0]
     attn_mask = mask[:, None]  # (B, 1, Lq, Lk)
+    heads = (cfg.num_heads, cfg.num_kv_heads, cfg.num_kv_heads)
+    cos, sin = rope_tables(positions, cfg.head_dim)
     cache: KVCache = []
     for i in range(cfg.depth):
         layers = [s.layers[i] for s in stacks]
-        qs, ks, vs = [], [], []
-        for layer, x in zip(layers, xs, strict=True):
-            h = layer.input_layernorm(x)
-            qs.append(layer.q_proj(h).view(b, x.shape[1], cfg.num_heads, cfg.head_dim))
-            ks.append(layer.k_proj(h).view(b, x.shape[1], cfg.num_kv_heads, cfg.head_dim))
-            vs.append(layer.v_proj(h).view(b, x.shape[1], cfg.num_kv_heads, cfg.head_dim))
-        q = rope(torch.cat(qs, 1).transpose(1, 2), positions)  # (B, H, Lq, D)
-        k = rope(torch.cat(ks, 1).transpose(1, 2), positions)  # (B, KV, Lq, D)
-        v = torch.cat(vs, 1).transpose(1, 2)
+        qkv = torch.cat(
+            [layer.qkv_proj(layer.input_layernorm(x)) for layer, x in zip(layers, xs, strict=True)], 1
+        )
+        qkv = qkv.view(b, qkv.shape[1], sum(heads), cfg.head_dim).transpose(1, 2)  # (B, H + 2KV, Lq, D)
+        q, k, v = qkv.split(heads, dim=1)
+        q, k = rope(q, cos, sin), rope(k, cos, sin)
         if return_cache:
             cache.append((k, v))
         if past is not None:

@@ -29,31 +29,36 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.zeros(width))
 
     def forward(self, x: Tensor) -> Tensor:
-        h = x.float()
-        h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + self.eps)
+        h = F.rms_norm(x.float(), (x.shape[-1],), eps=self.eps)
         return (h * (1.0 + self.weight.float())).type_as(x)
 
 
 class GemmaMLP(nn.Module):
+    """GeGLU; the gate and up projections are one matrix (rows: gate, then up) to halve the matmul calls."""
+
     def __init__(self, width: int, mlp_dim: int):
         super().__init__()
-        self.gate_proj = nn.Linear(width, mlp_dim, bias=False)
-        self.up_proj = nn.Linear(width, mlp_dim, bias=False)
+        self.gate_up_proj = nn.Linear(width, 2 * mlp_dim, bias=False)
         self.down_proj = nn.Linear(mlp_dim, width, bias=False)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.down_proj(F.gelu(self.gate_proj(x), approximate="tanh") * self.up_proj(x))
+        gate, up = self.gate_up_proj(x).chunk(2, dim=-1)
+        return self.down_proj(F.gelu(gate, approximate="tanh") * up)
 
 
 class GemmaLayer(nn.Module):
-    """The weights of one decoder layer. The attention itself runs in ``backbone`` across experts."""
+    """The weights of one decoder layer; the attention itself runs in ``backbone`` across experts.
+
+    Q, K and V are one matrix (rows: the query heads, then the key heads, then the value heads), so a
+    layer costs one input matmul per expert; the pi0 loader concatenates the published q/k/v weights.
+    """
 
     def __init__(self, cfg: GemmaConfig):
         super().__init__()
         self.input_layernorm = RMSNorm(cfg.width)
-        self.q_proj = nn.Linear(cfg.width, cfg.num_heads * cfg.head_dim, bias=False)
-        self.k_proj = nn.Linear(cfg.width, cfg.num_kv_heads * cfg.head_dim, bias=False)
-        self.v_proj = nn.Linear(cfg.width, cfg.num_kv_heads * cfg.head_dim, bias=False)
+        self.qkv_proj = nn.Linear(
+            cfg.width, (cfg.num_heads + 2 * cfg.num_kv_heads) * cfg.head_dim, bias=False
+        )
         self.o_proj = nn.Linear(cfg.num_heads * cfg.head_dim, cfg.width, bias=False)
         self.post_attention_layernorm = RMSNorm(cfg.width)
         self.mlp = GemmaMLP(cfg.width, cfg.mlp_dim)
@@ -69,15 +74,21 @@ class GemmaStack(nn.Module):
         self.norm = RMSNorm(cfg.width)
 
 
-def rope(x: Tensor, positions: Tensor, theta: float = ROPE_THETA) -> Tensor:
-    """Rotary embedding, half-split convention. x: (B, heads, L, D); positions: (B, L) int."""
-    d = x.shape[-1]
-    inv_freq = 1.0 / (theta ** (torch.arange(0, d, 2, device=x.device, dtype=torch.float32) / d))
+def rope_tables(positions: Tensor, head_dim: int, theta: float = ROPE_THETA) -> tuple[Tensor, Tensor]:
+    """cos, sin (B, 1, L, D) float32 for integer positions (B, L); computed once per forward."""
+    inv_freq = 1.0 / (
+        theta ** (torch.arange(0, head_dim, 2, device=positions.device, dtype=torch.float32) / head_dim)
+    )
     freqs = positions[..., None].float() * inv_freq  # (B, L, D/2)
-    emb = torch.cat((freqs, freqs), dim=-1)[:, None]  # (B, 1, L, D)
-    cos, sin = emb.cos().to(x.dtype), emb.sin().to(x.dtype)
+    emb = torch.cat((freqs, freqs), dim=-1)[:, None]
+    return emb.cos(), emb.sin()
+
+
+def rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Rotary embedding, half-split convention. x: (B, heads, L, D)."""
+    d = x.shape[-1]
     x1, x2 = x[..., : d // 2], x[..., d // 2 :]
-    return x * cos + torch.cat((-x2, x1), dim=-1) * sin
+    return x * cos.to(x.dtype) + torch.cat((-x2, x1), dim=-1) * sin.to(x.dtype)
 
 
 def sinusoidal_time_embedding(t: Tensor, width: int, min_period: float, max_period: float) -> Tensor:

@@ -32,10 +32,15 @@ _VISION = [
     (r"post_layernorm\.", "post_layernorm."),
 ]
 _GEMMA = [
-    (r"layers\.(\d+)\.(q_proj|k_proj|v_proj|o_proj)\.", r"layers.\1.self_attn.\2."),
-    (r"layers\.(\d+)\.(input_layernorm|post_attention_layernorm|mlp)\.", r"layers.\1.\2."),
+    (r"layers\.(\d+)\.o_proj\.", r"layers.\1.self_attn.o_proj."),
+    (r"layers\.(\d+)\.(input_layernorm|post_attention_layernorm|mlp\.down_proj)\.", r"layers.\1.\2."),
     (r"norm\.", "norm."),
 ]
+# Our fused matrices are the published ones stacked by rows.
+_FUSED = {
+    "qkv_proj": ("self_attn.q_proj", "self_attn.k_proj", "self_attn.v_proj"),
+    "mlp.gate_up_proj": ("mlp.gate_proj", "mlp.up_proj"),
+}
 _HEAD = {"state_proj": "state_proj", "in_proj": "action_in_proj", "out_proj": "action_out_proj"}
 _HEAD |= {"time_mlp_in": "action_time_mlp_in", "time_mlp_out": "action_time_mlp_out"}
 
@@ -48,21 +53,28 @@ def _sub(rules: list[tuple[str, str]], rest: str, key: str) -> str:
     raise KeyError(f"no pi0 name for parameter {key!r}")
 
 
-def pi0_name(key: str) -> str | None:
-    """Our parameter name -> its pi0 name (None: a parameter pi0 does not have)."""
+def _gemma(root: str, rest: str, key: str) -> list[str]:
+    m = re.match(r"layers\.(\d+)\.(qkv_proj|mlp\.gate_up_proj)\.(.+)$", rest)
+    if m:
+        return [f"{root}layers.{m[1]}.{part}.{m[3]}" for part in _FUSED[m[2]]]
+    return [root + _sub(_GEMMA, rest, key)]
+
+
+def pi0_names(key: str) -> list[str] | None:
+    """Our parameter name -> the pi0 tensors it is made of, stacked by rows (None: not a pi0 parameter)."""
     if key.startswith("vision."):
-        return PALIGEMMA + "model.vision_tower.vision_model." + _sub(_VISION, key[len("vision.") :], key)
+        return [PALIGEMMA + "model.vision_tower.vision_model." + _sub(_VISION, key[len("vision.") :], key)]
     if key.startswith("projector."):
-        return PALIGEMMA + "model.multi_modal_projector.linear." + key[len("projector.") :]
+        return [PALIGEMMA + "model.multi_modal_projector.linear." + key[len("projector.") :]]
     if key == "embed_tokens.weight":
-        return EMBED
+        return [EMBED]
     if key.startswith("vlm."):
-        return PALIGEMMA + "model.language_model." + _sub(_GEMMA, key[len("vlm.") :], key)
+        return _gemma(PALIGEMMA + "model.language_model.", key[len("vlm.") :], key)
     if key.startswith("action_expert."):
-        return EXPERT + "model." + _sub(_GEMMA, key[len("action_expert.") :], key)
+        return _gemma(EXPERT + "model.", key[len("action_expert.") :], key)
     if key.startswith("action_head."):
         module, _, param = key[len("action_head.") :].partition(".")
-        return f"{_HEAD[module]}.{param}"
+        return [f"{_HEAD[module]}.{param}"]
     return None
 
 
@@ -102,28 +114,35 @@ def load_pi0_weights(policy: Traj2ActionPolicy, path: str | Path) -> dict[str, l
         file_keys = {n[len(prefix) :]: n for n in names}
         if EMBED not in file_keys and IGNORED[0] in file_keys:
             file_keys[EMBED] = file_keys.pop(IGNORED[0])
-        wanted = {k: pi0_name(k) for k in own}
-        used = {v for v in wanted.values() if v is not None}
-        missing = sorted(v for v in used if v not in file_keys)
+        wanted = {k: pi0_names(k) for k in own}
+        used = {n for names in wanted.values() if names for n in names}
+        missing = sorted(n for n in used if n not in file_keys)
         unexpected = sorted(k for k in file_keys if k not in used and k not in IGNORED)
-        shapes = [
-            f"{file_keys[name]}: file {tuple(f.get_slice(file_keys[name]).get_shape())} vs model {tuple(own[k].shape)}"
-            for k, name in wanted.items()
-            if name in file_keys and tuple(f.get_slice(file_keys[name]).get_shape()) != tuple(own[k].shape)
-        ]
         problems = [
             f"{label}: {', '.join(items[:8])}" + (f" ... ({len(items)} in all)" if len(items) > 8 else "")
-            for label, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", shapes))
+            for label, items in (("missing", missing), ("unexpected", unexpected))
             if items
         ]
         if problems:
             raise CheckpointError(
                 f"pi0 weights {file} do not fit {policy.cfg.variant}: " + "; ".join(problems)
             )
+        placed = {k: names for k, names in wanted.items() if names is not None}
+        shapes = []
+        for k, names in placed.items():
+            parts = [tuple(f.get_slice(file_keys[n]).get_shape()) for n in names]
+            rows = sum(p[0] for p in parts) if all(len(p) and p[1:] == parts[0][1:] for p in parts) else -1
+            if rows == -1 or (rows, *parts[0][1:]) != tuple(own[k].shape):
+                shapes.append(f"{' + '.join(names)}: file {parts} vs model {tuple(own[k].shape)}")
+        if shapes:
+            raise CheckpointError(
+                f"pi0 weights {file} have the wrong shapes for this preset (is it pi0?): "
+                + "; ".join(shapes[:8])
+                + (f" ... ({len(shapes)} in all)" if len(shapes) > 8 else "")
+            )
         with torch.no_grad():
-            for k, name in wanted.items():
-                if name is not None:
-                    own[k].copy_(f.get_tensor(file_keys[name]))
+            for k, names in placed.items():
+                own[k].copy_(torch.cat([f.get_tensor(file_keys[n]) for n in names], dim=0))
     report: dict[str, list[str]] = {
         "loaded": sorted(k for k, v in wanted.items() if v),
         "copied": [],
@@ -135,11 +154,9 @@ def load_pi0_weights(policy: Traj2ActionPolicy, path: str | Path) -> dict[str, l
                 continue
             src = _trajectory_source(k)
             if src is not None and src in own:
-                if own[src].shape != own[k].shape:
-                    raise CheckpointError(
-                        f"cannot copy {src} {tuple(own[src].shape)} into {k} {tuple(own[k].shape)}"
-                    )
-                own[k].copy_(own[src])
+                # Heads whose padded dims differ share their leading block (xyz leads state and action).
+                block = tuple(slice(0, min(a, b)) for a, b in zip(own[src].shape, own[k].shape, strict=True))
+                own[k][block].copy_(own[src][block])
                 report["copied"].append(k)
             else:
                 report["new"].append(k)

@@ -137,6 +137,8 @@ class Traj2ActionPolicy(nn.Module):
         )
         if ids.shape[0] != b:
             raise InputError(f"{C.TASK!r} has {ids.shape[0]} strings for a batch of {b}")
+        keep = max(int(mask.sum(1).max()), 1)  # drop padding columns no sample uses
+        ids, mask = ids[:, :keep], mask[:, :keep]
         lang = self.embed_tokens(ids.to(dev))
         embs.append(lang * math.sqrt(cfg.vlm.width))
         valid.append(mask.to(dev))
