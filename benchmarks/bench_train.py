@@ -1,0 +1,150 @@
+"""Training throughput of a training preset, and how much of the machine's matmul throughput it uses.
+
+Measures, in one run: (1) dense matmul GFLOP/s in the preset's dtype (bf16 under autocast, else fp32);
+(2) the model's FLOPs per training sample (forward + backward, counted by torch's FLOP counter);
+(3) optimiser steps on a fixed in-memory batch (the model's own speed) and (4) steps through the real
+data loader on a generated dataset (what a run sees, video decoding included). Reports medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="sim", help="training preset")
+    p.add_argument("--variant", default="traj2action")
+    p.add_argument("--steps", type=int, default=8, help="timed optimiser steps (after 2 warm-up steps)")
+    p.add_argument("--batch-size", type=int, help="default: the preset's")
+    p.add_argument(
+        "--loader-steps", type=int, default=4, help="timed steps through the data loader (0: skip)"
+    )
+
+
+def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
+    """Median GFLOP/s of an n x n x n matmul (2 n^3 FLOPs) in ``dtype``."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    a @ b
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 / statistics.median(times) / 1e9
+
+
+def flops_per_sample(policy, batch, batch_size: int, autocast: bool) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter, torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        policy.compute_loss(batch)["loss"].backward()
+    policy.zero_grad(set_to_none=True)
+    return counter.get_total_flops() / batch_size
+
+
+def _timed_steps(policy, optimizer, batches, autocast: bool) -> list[float]:
+    times = []
+    for batch in batches:
+        t0 = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            loss = policy.compute_loss(batch)["loss"]
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def run(args: argparse.Namespace) -> dict:
+    from torch.utils.data import DataLoader
+
+    from traj2action.config import override
+    from traj2action.data.synthetic import write_synthetic
+    from traj2action.model.policy import build_policy
+    from traj2action.train.config import TRAIN_PRESETS, with_variant
+    from traj2action.train.data import build_training_data, fit_environment_state_dim
+    from traj2action.train.optim import build_optimizer
+    from traj2action.train.sampler import StepBatchSampler
+
+    cfg = with_variant(TRAIN_PRESETS[args.preset], args.variant)
+    if args.batch_size:
+        cfg = override(cfg, [f"batch_size={args.batch_size}"])
+    m = cfg.model
+    autocast = cfg.mixed_precision == "bf16"
+    dtype = torch.bfloat16 if autocast else torch.float32
+    print("[bench train] matmul throughput (bf16, fp32)", file=sys.stderr)
+    gflops = {d: matmul_gflops(d) for d in (torch.bfloat16, torch.float32)}
+    with tempfile.TemporaryDirectory() as tmp:
+        env_dim = m.environment_state_dim or None
+        robot = write_synthetic(
+            Path(tmp) / "robot",
+            "robot",
+            episodes=4,
+            length=80,
+            image_size=m.vision.image_size,
+            environment_state_dim=env_dim,
+        )
+        human = write_synthetic(
+            Path(tmp) / "human", "human", episodes=4, length=80, image_size=m.vision.image_size, seed=1
+        )
+        cfg = fit_environment_state_dim(cfg, [robot])
+        data = build_training_data(cfg, [robot], [human] if m.variant != "baseline" else [])
+        torch.manual_seed(0)
+        policy = build_policy(cfg.model, data.stats)
+        optimizer = build_optimizer(list(policy.parameters()), cfg.optim)
+        loader = DataLoader(
+            data.dataset,
+            batch_sampler=StepBatchSampler(data.weights, cfg.batch_size, seed=0),
+            num_workers=cfg.num_workers,
+            collate_fn=data.collate,
+        )
+        it = iter(loader)
+        batch = next(it)
+        fps = flops_per_sample(policy, batch, cfg.batch_size, autocast)
+        print(f"[bench train] {args.steps} model steps, batch {cfg.batch_size}", file=sys.stderr)
+        _timed_steps(policy, optimizer, [batch] * 2, autocast)
+        model_times = _timed_steps(policy, optimizer, [batch] * args.steps, autocast)
+        fp32_times = []
+        if autocast and not args.no_fp32:
+            print(f"[bench train] {args.steps} model steps in fp32 for comparison", file=sys.stderr)
+            fp32_times = _timed_steps(policy, optimizer, [batch] * args.steps, False)
+        loader_times = []
+        if args.loader_steps:
+            print(f"[bench train] {args.loader_steps} steps through the loader", file=sys.stderr)
+            for _ in range(args.loader_steps):
+                t0 = time.perf_counter()
+                b = next(it)
+                _timed_steps(policy, optimizer, [b], autocast)
+                loader_times.append(time.perf_counter() - t0)
+    step_s = statistics.median(model_times)
+    samples_s = cfg.batch_size / step_s
+    achieved = fps * samples_s / 1e9
+    fp32_samples_s = cfg.batch_size / statistics.median(fp32_times) if fp32_times else None
+    return {
+        "preset": args.preset,
+        "variant": m.variant,
+        "dtype": str(dtype).removeprefix("torch."),
+        "batch_size": cfg.batch_size,
+        "threads": torch.get_num_threads(),
+        "parameters_m": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
+        "model_gflop_per_sample": round(fps / 1e9, 3),
+        "median_step_s": round(step_s, 4),
+        "samples_per_s": round(samples_s, 2),
+        "samples_per_s_with_loader": round(cfg.batch_size / statistics.median(loader_times), 2)
+        if loader_times
+        else None,
+        "achieved_gflop_s": round(achieved, 1),
+        "matmul_gflop_s": round(gflops[dtype], 1),
+        "fraction_of_matmul": round(achieved / gflops[dtype], 3),
+        "matmul_gflop_s_by_dtype": {str(d).removeprefix("torch."): round(g, 1) for d, g in gflops.items()},
+        "fp32_samples_per_s": round(fp32_samples_s, 2) if fp32_samples_s else None,
+        "bf16_speedup_over_fp32": round(samples_s / fp32_samples_s, 2) if fp32_samples_s else None,
+    }
