@@ -237,7 +237,8 @@ class SimEnv(gym.Env):
     def camera_parameters(self) -> dict:
         """Intrinsics and OpenCV-convention extrinsics of the static cameras (see docs/simulation.md)."""
         f = 0.5 * self.image_size / math.tan(math.radians(CAMERA_FOVY) / 2)
-        c = 0.5 * self.image_size
+        c = 0.5 * (self.image_size - 1)  # pixel centres at integers
+        mujoco.mj_kinematics(self.model, self.data)
         out = {}
         for cam in STATIC_CAMERAS:
             cid = self.model.camera(cam).id
