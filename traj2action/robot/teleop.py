@@ -8,6 +8,7 @@ Keys (terminal): ``s`` start, ``y`` success (save), ``d`` discard, ``r`` reset (
 from __future__ import annotations
 
 import contextlib
+import os
 import queue
 import select
 import sys
@@ -87,14 +88,16 @@ class TerminalKeys:
         threading.Thread(target=self._loop, name="keys", daemon=True).start()
 
     def _loop(self) -> None:
+        fd = self.stream.fileno()
         while self._running.is_set():
-            ready, _, _ = select.select([self.stream], [], [], 0.05)
+            ready, _, _ = select.select([fd], [], [], 0.05)
             if ready:
-                ch = self.stream.read(1)
-                if not ch:
+                chunk = os.read(fd, 64)  # unbuffered: a buffered read would hide keys from select
+                if not chunk:
                     return
-                if ch.lower() in KEYS:
-                    self._queue.put(KEYS[ch.lower()])
+                for ch in chunk.decode(errors="ignore").lower():
+                    if ch in KEYS:
+                        self._queue.put(KEYS[ch])
 
     def poll(self) -> frozenset[str]:
         out = set()
