@@ -239,6 +239,7 @@ class SimEnv(gym.Env):
         f = 0.5 * self.image_size / math.tan(math.radians(CAMERA_FOVY) / 2)
         c = 0.5 * (self.image_size - 1)  # pixel centres at integers
         mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
         out = {}
         for cam in STATIC_CAMERAS:
             cid = self.model.camera(cam).id
