@@ -12,7 +12,7 @@ from traj2action.config import ConfigError, override
 from traj2action.train import checkpoint as ck
 from traj2action.train.config import TRAIN_PRESETS
 from traj2action.train.data import TrainingData
-from traj2action.train.trainer import train
+from traj2action.train.trainer import read_metrics, train
 
 
 class FakeSamples(torch.utils.data.Dataset):
@@ -87,6 +87,7 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     assert any(not torch.equal(w1[k], a[k]) for k in a)
     info = json.loads((tmp_path / "b" / "run.json").read_text())
     assert info["status"] == "finished" and [s["from_step"] for s in info["segments"]] == [0, 2]
+    assert [m["step"] for m in read_metrics(tmp_path / "b")] == [1, 2, 3]
 
 
 def test_rerun_of_finished_run_does_nothing(tmp_path):

@@ -34,6 +34,7 @@ from .rng import rng_state, seed_everything, set_rng_state
 from .sampler import StepBatchSampler
 
 RUN_INFO = "run.json"
+METRICS = "metrics.jsonl"  # one JSON line per logged step: step, losses, lr, grad_norm, samples_per_s
 
 
 class _Loss(nn.Module):
@@ -69,6 +70,24 @@ def check_resume_config(run_dir: Path, cfg: TrainConfig, data_summary: Mapping[s
         now = data_summary.get("datasets")
         if before is not None and before != now:
             raise ConfigError(f"{run_dir} was trained on other datasets: {before} != {now}")
+
+
+def _truncate_metrics(run_dir: Path, step: int) -> None:
+    """Drop metric lines logged after the checkpoint a run resumes from (those steps are replayed)."""
+    path = Path(run_dir) / METRICS
+    if not path.exists():
+        return
+    keep = [
+        line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step
+    ]
+    path.write_text("".join(line + "\n" for line in keep))
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, float]]:
+    path = Path(run_dir) / METRICS
+    return (
+        [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    )
 
 
 def _write_run_info(run_dir: Path, info: dict[str, Any]) -> None:
@@ -173,6 +192,7 @@ def train(
         accelerator.init_trackers("train")
 
     if main:
+        _truncate_metrics(run_dir, start)
         info.setdefault("command", command)
         info.setdefault("started", time.strftime("%Y-%m-%dT%H:%M:%S"))
         info.update(
@@ -256,6 +276,9 @@ def train(
             window_t, window_samples = now, 0
             if cfg.log_with:
                 accelerator.log({f"train/{k}": v for k, v in last.items()}, step=done)
+            if main:
+                with open(run_dir / METRICS, "a") as f:
+                    f.write(json.dumps({"step": done, **last}) + "\n")
             bar.set_postfix(
                 loss=f"{sums['loss']:.4f}",
                 lr=f"{lr:.2e}",
