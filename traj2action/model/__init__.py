@@ -5,6 +5,7 @@ from traj2action.model.checkpoint import CheckpointError, load_pretrained, save_
 from traj2action.model.config import MODEL_PRESETS, VARIANTS, GemmaConfig, ModelConfig, VisionConfig
 from traj2action.model.pi0_weights import load_pi0_weights
 from traj2action.model.policy import InputError, Traj2ActionPolicy, build_policy, required_stats
+from traj2action.model.synthetic import synthetic_batch, unit_stats
 
 __all__ = [
     "MODEL_PRESETS",
@@ -20,4 +21,6 @@ __all__ = [
     "load_pretrained",
     "required_stats",
     "save_pretrained",
+    "synthetic_batch",
+    "unit_stats",
 ]

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from traj2action import constants as C
-from traj2action.model.backbone import KVCache, mot_forward
+from traj2action.model.backbone import mot_forward
 from traj2action.model.config import ModelConfig
 from traj2action.model.layers import GemmaStack, RMSNorm, SiglipVision, sinusoidal_time_embedding
 from traj2action.model.masks import S_TRAJ, A, P, S, T, attention_mask, block_table, positions
@@ -211,6 +211,28 @@ class Traj2ActionPolicy(nn.Module):
         draw = torch.rand(1 if self.cfg.mask_per_batch else b, device=dev) < p
         return draw.expand(b)
 
+    def velocity(
+        self,
+        obs: Mapping,
+        x_act: Tensor,
+        x_traj: Tensor | None,
+        t: Tensor,
+        drop_prefix: Tensor | None = None,
+        has_action: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor | None]:
+        """One uncached pass over all blocks: predicted velocities (B, H, max_*_dim), float32.
+
+        x_act, x_traj: normalised noisy chunks at flow time t (B,); drop_prefix: (B,) rows whose S and A
+        blocks lose P; has_action: (B,) robot rows (only ``naive_cotrain`` reads it, for human states).
+        """
+        state, traj_state = self._states(obs, has_action)
+        prefix, prefix_valid = self.embed_prefix(obs)
+        blocks, valid = self._layout(prefix_valid)
+        mask = attention_mask(blocks, valid, self.table.to(prefix.device), drop_prefix)
+        suffix = self._suffix(state, traj_state, x_act, x_traj, t)
+        outs, _ = mot_forward(self._stacks(), [prefix, *suffix], mask, positions(valid))
+        return self._velocities(outs)
+
     # ----- training -----------------------------------------------------------------------------------
 
     def compute_loss(self, batch: Mapping) -> dict[str, Tensor]:
@@ -218,7 +240,6 @@ class Traj2ActionPolicy(nn.Module):
         cfg, dev = self.cfg, self._device()
         b = _batch_size(batch)
         has_action = _get(batch, C.HAS_ACTION, dev).bool().reshape(b)
-        state, traj_state = self._states(batch, has_action)
         act, act_valid = self._action_target(batch, has_action, b, dev)  # (B, H, Da), (B, H, Da)
 
         t = _sample_time(cfg, b, dev)
@@ -230,16 +251,7 @@ class Traj2ActionPolicy(nn.Module):
             noise_traj = torch.randn_like(traj)
             x_traj = t[:, None, None] * noise_traj + (1 - t[:, None, None]) * traj
 
-        prefix, prefix_valid = self.embed_prefix(batch)
-        blocks, valid = self._layout(prefix_valid)
-        mask = attention_mask(blocks, valid, self.table.to(dev), self._drop_prefix(b, dev))
-        outs, _ = mot_forward(
-            self._stacks(),
-            [prefix, *self._suffix(state, traj_state, x_act, x_traj, t)],
-            mask,
-            positions(valid),
-        )
-        v_act, v_traj = self._velocities(outs)
+        v_act, v_traj = self.velocity(batch, x_act, x_traj, t, self._drop_prefix(b, dev), has_action)
         action_loss = _masked_mse(v_act, noise_act - act, act_valid)
         zero = action_loss.new_zeros(())
         traj_loss = _masked_mse(v_traj, noise_traj - traj, traj_valid) if v_traj is not None else zero
@@ -308,27 +320,12 @@ class Traj2ActionPolicy(nn.Module):
         )
         with ctx:
             b = _batch_size(observation)
-            state, traj_state = self._states(observation)
             x_act, x_traj = self._initial_noise(noise, b, dev)
-            prefix, prefix_valid = self.embed_prefix(observation)
-            blocks, valid = self._layout(prefix_valid)
-            mask = attention_mask(blocks, valid, self.table.to(dev))
-            pos = positions(valid)
-            lp = prefix.shape[1]
-            cache: KVCache | None = None
-            if use_cache:
-                _, cache = mot_forward(
-                    [self.vlm], [prefix], mask[:, :lp, :lp], pos[:, :lp], return_cache=True
-                )
+            step = self.velocity if not use_cache else self._cached_velocity(observation)
             dt = -1.0 / steps
             for k in range(steps):
                 t = torch.full((b,), 1.0 + k * dt, device=dev)
-                suffix = self._suffix(state, traj_state, x_act, x_traj, t)
-                if use_cache:
-                    outs, _ = mot_forward(self._stacks()[1:], suffix, mask[:, lp:], pos[:, lp:], past=cache)
-                else:
-                    outs, _ = mot_forward(self._stacks(), [prefix, *suffix], mask, pos)
-                v_act, v_traj = self._velocities(outs)
+                v_act, v_traj = step(observation, x_act, x_traj, t)
                 x_act = x_act + dt * v_act
                 if x_traj is not None:
                     x_traj = x_traj + dt * v_traj
@@ -336,6 +333,24 @@ class Traj2ActionPolicy(nn.Module):
         if x_traj is not None:
             out["trajectory"] = self._unnorm(C.TRAJECTORY, x_traj[..., : cfg.trajectory_dim])
         return out
+
+    def _cached_velocity(self, observation: Mapping):
+        """Run the prefix once; return a ``velocity``-like step that attends its cached keys/values."""
+        state, traj_state = self._states(observation)
+        prefix, prefix_valid = self.embed_prefix(observation)
+        blocks, valid = self._layout(prefix_valid)
+        mask = attention_mask(blocks, valid, self.table.to(prefix.device))
+        pos, lp = positions(valid), prefix.shape[1]
+        _, cache = mot_forward([self.vlm], [prefix], mask[:, :lp, :lp], pos[:, :lp], return_cache=True)
+
+        def step(
+            _obs: Mapping, x_act: Tensor, x_traj: Tensor | None, t: Tensor
+        ) -> tuple[Tensor, Tensor | None]:
+            suffix = self._suffix(state, traj_state, x_act, x_traj, t)
+            outs, _ = mot_forward(self._stacks()[1:], suffix, mask[:, lp:], pos[:, lp:], past=cache)
+            return self._velocities(outs)
+
+        return step
 
     def _initial_noise(self, noise: Mapping[str, Tensor] | None, b: int, dev) -> tuple[Tensor, Tensor | None]:
         cfg, h = self.cfg, self.cfg.chunk
