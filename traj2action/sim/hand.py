@@ -62,8 +62,8 @@ OPEN_TIPS = {"index": np.array([0.002, -0.006, 0.04]), "thumb": np.array([-0.002
 PINCH_TIPS = {"index": np.array([0.0, -0.003, 0.007]), "thumb": np.array([0.0, 0.003, -0.007])}
 JOINT_FRACTIONS = (0.0, 0.45, 0.75, 1.0)
 BONE_RADIUS = 0.0085
-EGO_POS = np.array([-0.1, 0.0, 0.085])  # back of the hand, behind the knuckles
-EGO_TARGET = np.array([0.08, 0.0, -0.06])
+EGO_POS = np.array([-0.08, 0.0, 0.115])  # back of the hand, behind the knuckles
+EGO_TARGET = np.array([0.12, 0.0, -0.1])
 PINCH_SPEED = 6.0  # aperture units per second (a pinch takes ~0.17 s)
 
 
