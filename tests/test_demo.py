@@ -1,0 +1,23 @@
+"""The demo end to end at tiny scale: collect, train both variants, evaluate, table, plots; a rerun reuses
+everything that finished."""
+
+import json
+
+from traj2action.experiments.demo import format_table, run_demo
+
+
+def test_tiny_demo_end_to_end_and_rerun_skips(tmp_path):
+    result = run_demo(tmp_path, "tiny", progress=False)
+    rows = result["rows"]
+    assert [r["variant"] for r in rows] == ["baseline", "traj2action"]
+    assert [(r["robot_demos"], r["human_demos"]) for r in rows] == [(2, 0), (2, 2)]
+    assert all(r["trials"] == 2 and 0.0 <= r["score"] <= 1.0 and r["command"] for r in rows)
+    assert (tmp_path / "demo.png").stat().st_size > 10_000
+    for name in ("baseline", "traj2action"):
+        report = json.loads((tmp_path / "runs" / name / "eval_pwb" / "report.json").read_text())
+        assert report["variant"] == name and len(report["trials"]) == 2
+        assert (tmp_path / "runs" / name / "eval_pwb" / "trajectories.png").is_file()
+    assert "traj2action" in format_table(rows)
+    again = run_demo(tmp_path, "tiny", progress=False)
+    assert again["wall_s"] < result["wall_s"]
+    assert [r["score"] for r in again["rows"]] == [r["score"] for r in rows]

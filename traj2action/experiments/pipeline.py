@@ -1,0 +1,160 @@
+"""Collect → train → evaluate, each step skipped when its result already exists.
+
+The demo and the experiment suites are lists of these steps; rerunning one after an interruption picks up
+where it stopped: finished datasets, trainings (a killed training resumes from its checkpoint) and
+evaluations are reused, and every run records its command, seed, data sizes and wall time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from traj2action.config import frozen, to_dict
+
+DONE = "collected.json"
+
+
+@frozen
+class DataSpec:
+    """A simulated demonstration set: who, which task, how many episodes, from which seed."""
+
+    task: str
+    embodiment: str  # "robot" or "human"
+    episodes: int
+    seed: int = 0
+    image_size: int = 96
+    tray: str | None = None  # PTT only: restrict the target tray (the zero-shot experiment)
+
+    @property
+    def name(self) -> str:
+        tray = f"_{self.tray}" if self.tray else ""
+        return f"{self.task}_{self.embodiment}{tray}_{self.episodes}ep_s{self.seed}_{self.image_size}px"
+
+
+@frozen
+class RunSpec:
+    """One training run and its evaluation."""
+
+    name: str
+    preset: str
+    variant: str
+    robot: tuple[DataSpec, ...]
+    human: tuple[DataSpec, ...] = ()
+    eval_task: str = "pwb"
+    steps: int | None = None
+    seed: int = 0
+    overrides: tuple[str, ...] = ()
+    trials: int = 50
+
+
+def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Path:
+    """The dataset of ``spec`` under ``data_root``, collected unless a finished copy is there."""
+    from traj2action.sim.collect import collect
+
+    out = Path(data_root) / spec.name
+    if (out / DONE).is_file():
+        return out
+    if out.exists():  # an interrupted collection: start it again
+        shutil.rmtree(out)
+    t0 = time.monotonic()
+    kwargs: dict[str, Any] = {"tray": spec.tray} if spec.tray else {}
+    collect(
+        spec.task,
+        spec.embodiment,
+        spec.episodes,
+        out,
+        seed=spec.seed,
+        image_size=spec.image_size,
+        progress=progress,
+        **kwargs,
+    )
+    (out / DONE).write_text(json.dumps({**to_dict(spec), "wall_s": time.monotonic() - t0}, indent=2) + "\n")
+    return out
+
+
+def train_command(spec: RunSpec, robot: Sequence[Path], human: Sequence[Path], out: Path) -> list[str]:
+    """The ``traj2action train`` command line equivalent to the run (recorded, and shown to the user)."""
+    cmd = ["traj2action", "train", "--preset", spec.preset, "--variant", spec.variant, "--out", str(out)]
+    for p in robot:
+        cmd += ["--robot", str(p)]
+    for p in human:
+        cmd += ["--human", str(p)]
+    if spec.steps is not None:
+        cmd += ["--steps", str(spec.steps)]
+    cmd += ["--seed", str(spec.seed), *spec.overrides]
+    return cmd
+
+
+def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bool = True) -> Path:
+    """Train the run (or resume it, or skip it if finished); returns its run directory."""
+    import argparse
+    import shlex
+
+    from traj2action.cli.train import build_config
+    from traj2action.train.data import build_training_data, fit_environment_state_dim
+    from traj2action.train.trainer import train
+
+    robot = [ensure_dataset(data_root, d, progress) for d in spec.robot]
+    human = [ensure_dataset(data_root, d, progress) for d in spec.human]
+    out = Path(runs_root) / spec.name
+    info = out / "run.json"
+    if info.is_file() and json.loads(info.read_text()).get("status") == "finished":
+        return out
+    cmd = train_command(spec, robot, human, out)
+    args = argparse.Namespace(
+        preset=spec.preset,
+        variant=spec.variant,
+        steps=spec.steps,
+        seed=spec.seed,
+        overrides=list(spec.overrides),
+    )
+    cfg = fit_environment_state_dim(build_config(args), robot)
+    data = build_training_data(cfg, robot, human)
+    train(cfg, out, data, command=shlex.join(cmd), progress=progress)
+    return out
+
+
+def ensure_evaluated(
+    run_dir: Path, spec: RunSpec, progress: bool = True, **eval_fields: Any
+) -> dict[str, Any]:
+    """Evaluate the run's final checkpoint on ``spec.eval_task`` (skipped if the same evaluation exists)."""
+    from traj2action.eval.evaluate import EvalConfig, evaluate_checkpoint
+
+    cfg = EvalConfig(trials=spec.trials, **eval_fields)
+    out = Path(run_dir) / f"eval_{spec.eval_task}"
+    report_path = out / "report.json"
+    if report_path.is_file():
+        report = json.loads(report_path.read_text())
+        if report.get("config", {}).get("trials") == cfg.trials:
+            return report
+    return evaluate_checkpoint(run_dir, spec.eval_task, out, cfg, progress=progress)
+
+
+def result_row(run_dir: Path, spec: RunSpec, report: dict[str, Any]) -> dict[str, Any]:
+    """One line of a results table: what was trained on what, for how long, and how well it did."""
+    info = json.loads((Path(run_dir) / "run.json").read_text())
+    data = info.get("data", {})
+    s = report["summary"]
+    return {
+        "run": spec.name,
+        "variant": spec.variant,
+        "task": spec.eval_task,
+        "robot_demos": data.get("robot_episodes"),
+        "human_demos": data.get("human_episodes"),
+        "steps": info.get("step"),
+        "seed": info.get("seed"),
+        "train_min": round(info.get("wall_s", 0.0) / 60, 2),
+        "eval_min": round(report.get("wall_s", 0.0) / 60, 2),
+        "metric": s["metric"],
+        "score": s["score"],
+        "ci95": s["score_ci95"],
+        "trials": s["trials"],
+        "command": info.get("command"),
+        "spec": dataclasses.asdict(spec),
+    }
