@@ -46,12 +46,21 @@ def run(args: argparse.Namespace) -> dict:
     from traj2action.sim import collect
 
     tasks = [t for t in args.tasks.split(",") if t]
-    out: dict = {"image_size": args.image_size, "repeats": args.repeats, "steps_per_s": {}, "demos_per_min": {}}
+    out: dict = {
+        "image_size": args.image_size,
+        "repeats": args.repeats,
+        "steps_per_s": {},
+        "demos_per_min": {},
+    }
     for task in tasks:
         for emb in EMBODIMENTS:
             key = f"{task}/{emb}"
-            rendered = [_steps_per_s(task, emb, args.image_size, args.steps, True) for _ in range(args.repeats)]
-            physics = [_steps_per_s(task, emb, args.image_size, args.steps, False) for _ in range(args.repeats)]
+            rendered = [
+                _steps_per_s(task, emb, args.image_size, args.steps, True) for _ in range(args.repeats)
+            ]
+            physics = [
+                _steps_per_s(task, emb, args.image_size, args.steps, False) for _ in range(args.repeats)
+            ]
             out["steps_per_s"][key] = {
                 "render_left_ego": round(statistics.median(rendered), 1),
                 "physics_only": round(statistics.median(physics), 1),

@@ -10,7 +10,9 @@ from traj2action.constants import EMBODIMENTS, TASKS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("sim", help="simulation: collect demos, view cameras, replay episodes", description=__doc__)
+    p = sub.add_parser(
+        "sim", help="simulation: collect demos, view cameras, replay episodes", description=__doc__
+    )
     s = p.add_subparsers(dest="sim_command", required=True)
 
     c = s.add_parser("collect", help="record scripted demonstrations as a dataset")
@@ -61,7 +63,9 @@ def _collect(args: argparse.Namespace) -> int:
 def _view(args: argparse.Namespace) -> int:
     from traj2action.sim.view import write_views
 
-    paths = write_views(args.task, args.out, embodiment=args.embodiment, size=args.size, config_index=args.config_index)
+    paths = write_views(
+        args.task, args.out, embodiment=args.embodiment, size=args.size, config_index=args.config_index
+    )
     print(json.dumps({"task": args.task, "files": [str(p) for p in paths]}))
     return 0
 

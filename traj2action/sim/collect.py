@@ -105,7 +105,9 @@ def _human_rows(frames: list[dict], cameras: dict) -> list[dict]:
         row[TRAJECTORY_STATE] = obs[TRAJECTORY_STATE]
         row[HAND_KEYPOINTS_3D] = kp
         for cam in STATIC_CAMERAS:
-            row[f"{KEYPOINTS_2D_PREFIX}{cam}"] = project(kp.astype(np.float64), cameras[cam]).astype(np.float32)
+            row[f"{KEYPOINTS_2D_PREFIX}{cam}"] = project(kp.astype(np.float64), cameras[cam]).astype(
+                np.float32
+            )
         rows.append(row)
     return rows
 
@@ -143,7 +145,9 @@ def collect(
 
     out_dir = Path(out_dir)
     cameras = (*CAMERAS, *HUMAN_EXTRA_CAMERAS) if embodiment == "human" else CAMERAS
-    env = SimEnv(task, embodiment=embodiment, image_size=image_size, control_hz=fps, render=True, cameras=cameras)
+    env = SimEnv(
+        task, embodiment=embodiment, image_size=image_size, control_hz=fps, render=True, cameras=cameras
+    )
     if tray is not None and env.task.name != "ptt":
         raise ValueError(f"--tray only applies to ptt, not {task!r}")
     writer = DatasetWriter.create(
@@ -180,7 +184,9 @@ def collect(
         bar.close()
         writer.close()
         env.close()
-    (out_dir / CAMERAS_META).write_text(json.dumps({"convention": "opencv", "cameras": camera_params}, indent=1))
+    (out_dir / CAMERAS_META).write_text(
+        json.dumps({"convention": "opencv", "cameras": camera_params}, indent=1)
+    )
     if saved < episodes:
         raise RuntimeError(
             f"only {saved} of {episodes} {task} {embodiment} demos succeeded in {len(seeds)} attempts "

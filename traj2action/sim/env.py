@@ -8,6 +8,7 @@ keeps two 96x96 cameras above real time on a CPU.
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import gymnasium as gym
 import mujoco
@@ -50,7 +51,7 @@ def _validate_action(action) -> np.ndarray:
 class SimEnv(gym.Env):
     """One task with one embodiment. See docs/simulation.md for observations, actions and metrics."""
 
-    metadata = {"render_modes": ["rgb_array"]}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
 
     def __init__(
         self,
@@ -77,7 +78,9 @@ class SimEnv(gym.Env):
         self.cameras = tuple(cameras)
         self.substeps = math.ceil(1.0 / (self.control_hz * MAX_PHYSICS_DT))
         agent_xml = panda_xml() if embodiment == "robot" else hand_xml()
-        self.xml = build_xml(self.task.objects_xml(), agent_xml, timestep=1.0 / (self.control_hz * self.substeps))
+        self.xml = build_xml(
+            self.task.objects_xml(), agent_xml, timestep=1.0 / (self.control_hz * self.substeps)
+        )
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.data = mujoco.MjData(self.model)
         self.agent = Panda(self.model, self.data) if embodiment == "robot" else Hand(self.model, self.data)
@@ -103,9 +106,7 @@ class SimEnv(gym.Env):
 
     def _space(self) -> dict:
         s = self.image_size
-        space = {
-            f"{IMAGE_PREFIX}{c}": gym.spaces.Box(0, 255, (s, s, 3), np.uint8) for c in self.cameras
-        }
+        space = {f"{IMAGE_PREFIX}{c}": gym.spaces.Box(0, 255, (s, s, 3), np.uint8) for c in self.cameras}
         space[STATE] = gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
         space[TRAJECTORY_STATE] = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
         space[ENVIRONMENT_STATE] = gym.spaces.Box(-np.inf, np.inf, (self.environment_state_dim,), np.float32)
@@ -218,9 +219,9 @@ class SimEnv(gym.Env):
 
     def environment_state(self) -> np.ndarray:
         """(7 * bodies,) [pos (3), quat xyzw (4)] per task body, in ``task.bodies`` order."""
-        return np.concatenate([np.concatenate([self.body_pos(n), self.body_quat(n)]) for n in self.task.bodies]).astype(
-            np.float32
-        )
+        return np.concatenate(
+            [np.concatenate([self.body_pos(n), self.body_quat(n)]) for n in self.task.bodies]
+        ).astype(np.float32)
 
     def render_camera(self, camera: str, size: int | None = None) -> np.ndarray:
         """(S, S, 3) uint8 image of one camera."""
@@ -365,13 +366,17 @@ class SimEnv(gym.Env):
             if dist < PINCH_REACH:
                 body = self.model.body(name)
                 hand.set_pose(start_pos, start_quat)
-                hand.attach(int(self.model.jnt_qposadr[body.jntadr[0]]), int(self.model.jnt_dofadr[body.jntadr[0]]))
+                hand.attach(
+                    int(self.model.jnt_qposadr[body.jntadr[0]]), int(self.model.jnt_dofadr[body.jntadr[0]])
+                )
         elif not hand.closed and was_closed:
             hand.release()
         hand.advance_aperture(dt)
         for k in range(1, self.substeps + 1):
             s = k / self.substeps
-            q = (1 - s) * start_quat + s * (target_quat if np.dot(start_quat, target_quat) >= 0 else -target_quat)
+            q = (1 - s) * start_quat + s * (
+                target_quat if np.dot(start_quat, target_quat) >= 0 else -target_quat
+            )
             hand.set_pose((1 - s) * start_pos + s * target_pos, q, bones=k == self.substeps)
             mujoco.mj_step(self.model, self.data)
             hand.zero_attached_velocity()
@@ -404,5 +409,6 @@ def make_env(
     **kwargs,
 ) -> SimEnv:
     """The environment for one of ``TASKS`` ("pwb", "ptt", "srp", "spc"); unknown names raise ValueError."""
-    return SimEnv(task, embodiment=embodiment, image_size=image_size, control_hz=control_hz, render=render, **kwargs)
-
+    return SimEnv(
+        task, embodiment=embodiment, image_size=image_size, control_hz=control_hz, render=render, **kwargs
+    )

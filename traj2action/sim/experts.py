@@ -18,8 +18,14 @@ from traj2action.sim.env import HAND_DOWN_QUAT, SimEnv
 from traj2action.sim.robot import DOWN_QUAT
 from traj2action.sim.tasks import Pick
 
-
 RETREAT_HEIGHT = 0.08  # m, straight up after releasing an object
+
+
+LIFT_HEIGHT = 0.18  # m, how high a pick-only task (PWB) lifts its object above the grasp point
+
+
+def _up(h: float) -> np.ndarray:
+    return np.array([0.0, 0.0, h])
 
 
 @frozen
@@ -83,15 +89,15 @@ class ScriptedExpert:
         offset = np.asarray(pick.grasp_offset)
         grasp = lambda: env.body_pos(obj) + offset  # noqa: E731 - read live, the object may move
         phases = [
-            _Goal("approach", -1.0, point=lambda: grasp() + [0, 0, p.hover], via=True),
+            _Goal("approach", -1.0, point=lambda: grasp() + _up(p.hover), via=True),
             _Goal("move", -1.0, point=grasp),
             _Goal("wait", 1.0, seconds=p.grip_wait),
         ]
         if pick.target is None:
-            lift = lambda: env.body_pos(obj) * [1, 1, 0] + offset * [0, 0, 1] + [0, 0, 0.18]  # noqa: E731
+            lift = lambda: env.body_pos(obj) * [1, 1, 0] + _up(offset[2] + LIFT_HEIGHT)  # noqa: E731
             return [*phases, _Goal("move", 1.0, point=lift), _Goal("wait", 1.0, seconds=0.5)]
-        release = lambda: env.body_pos(pick.target) + [0, 0, pick.place_dz]  # noqa: E731
-        above = lambda: release() + [0, 0, p.clearance]  # noqa: E731
+        release = lambda: env.body_pos(pick.target) + _up(pick.place_dz)  # noqa: E731
+        above = lambda: release() + _up(p.clearance)  # noqa: E731
         return [
             *phases,
             _Goal("lift", 1.0, obj=obj, point=above),
@@ -122,14 +128,16 @@ class ScriptedExpert:
     def _start_phase(self, goal: _Goal) -> None:
         self.timer = 0.0
         self.via_point = None
-        self._anchor = self._endpoint() + [0.0, 0.0, RETREAT_HEIGHT]
+        self._anchor = self._endpoint() + _up(RETREAT_HEIGHT)
         if goal.via and self.p.via_offset > 0:
             start, end = self._endpoint(), self._endpoint_goal(goal)
             d = end - start
             lateral = np.array([-d[1], d[0], 0.0])
             lateral /= max(np.linalg.norm(lateral), 1e-9)
             off = self.p.via_offset
-            self.via_point = 0.5 * (start + end) + lateral * self.rng.uniform(-off, off) + [0, 0, self.rng.uniform(0, off)]
+            self.via_point = (
+                0.5 * (start + end) + lateral * self.rng.uniform(-off, off) + [0, 0, self.rng.uniform(0, off)]
+            )
 
     def act(self) -> np.ndarray:
         """The (7,) action for this control step."""

@@ -74,10 +74,7 @@ def keypoints_local(aperture: float) -> np.ndarray:
     kp[0] = WRIST
     for name, chain in CHAINS.items():
         base = BASES[name]
-        if name in OPEN_TIPS:
-            tip = a * OPEN_TIPS[name] + (1 - a) * PINCH_TIPS[name]
-        else:
-            tip = CURLED_TIPS[name]
+        tip = a * OPEN_TIPS[name] + (1 - a) * PINCH_TIPS[name] if name in OPEN_TIPS else CURLED_TIPS[name]
         ctrl = 0.5 * (base + tip) + BULGE[name]
         for idx, s in zip(chain, JOINT_FRACTIONS, strict=True):
             kp[idx] = (1 - s) ** 2 * base + 2 * (1 - s) * s * ctrl + s**2 * tip
@@ -138,7 +135,9 @@ class Hand:
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData):
         self.model, self.data = model, data
         self.bone_mocap = np.array([model.body(f"bone{i}").mocapid[0] for i in range(len(BONES))])
-        self.bone_geom = np.array([np.flatnonzero(model.geom_bodyid == model.body(f"bone{i}").id)[0] for i in range(len(BONES))])
+        self.bone_geom = np.array(
+            [np.flatnonzero(model.geom_bodyid == model.body(f"bone{i}").id)[0] for i in range(len(BONES))]
+        )
         self.frame_mocap = model.body("hand_frame").mocapid[0]
         self.pos = np.zeros(3)
         self.quat = np.array([0.0, 0.0, 0.0, 1.0])
@@ -200,7 +199,9 @@ class Hand:
         """Target pose (pos, quat) after a (7,) action; updates the pinch state by hysteresis."""
         self.closed = gripper_hysteresis(float(action[6]), self.closed)
         target_pos = self.pos + np.asarray(action[:3], dtype=np.float64)
-        target_quat = matrix_to_quat(axis_angle_to_matrix(np.asarray(action[3:6])) @ quat_to_matrix(self.quat))
+        target_quat = matrix_to_quat(
+            axis_angle_to_matrix(np.asarray(action[3:6])) @ quat_to_matrix(self.quat)
+        )
         return target_pos, target_quat
 
     def advance_aperture(self, dt: float) -> None:

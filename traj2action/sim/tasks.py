@@ -9,7 +9,7 @@ demonstrator performs, and its predicates. Predicates read the simulation throug
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 
@@ -66,6 +66,10 @@ def _free_body(name: str, geoms: str) -> str:
     return f'<body name="{name}" pos="0 0 -1"><freejoint name="{name}_joint"/>{geoms}</body>'
 
 
+def _pose(name: str, xy, yaw: float) -> tuple[str, float, float, float]:
+    return (name, float(xy[0]), float(xy[1]), float(yaw))
+
+
 def _scatter(rng: np.random.Generator, n: int, box, min_dist: float, avoid=()) -> list[np.ndarray]:
     """n points uniform in box ((x0, x1), (y0, y1)) at least min_dist apart (and from ``avoid``)."""
     (x0, x1), (y0, y1) = box
@@ -81,7 +85,7 @@ class Task:
     """Base class; subclasses fill in objects, sampling, plan and success."""
 
     name: str = ""
-    free_bodies: dict[str, float] = {}  # name -> z of the body origin when resting on the table
+    free_bodies: ClassVar[dict[str, float]] = {}  # name -> z of the body origin when resting on the table
     fixed_bodies: tuple[str, ...] = ()  # mocap bodies
     max_seconds: float = 15.0
     num_waypoints: int = 0
@@ -130,7 +134,9 @@ class Task:
 
 
 def _with_index(cfg: EpisodeConfig, index: int) -> EpisodeConfig:
-    return EpisodeConfig(task=cfg.task, index=index, poses=cfg.poses, tray=cfg.tray, distractor=cfg.distractor)
+    return EpisodeConfig(
+        task=cfg.task, index=index, poses=cfg.poses, tray=cfg.tray, distractor=cfg.distractor
+    )
 
 
 def _lifted(view: SimView, name: str, height: float) -> bool:
@@ -144,7 +150,7 @@ def _grasped(view: SimView, name: str) -> bool:
 # -- PWB -------------------------------------------------------------------------------------------------
 class PickWaterBottle(Task):
     name = "pwb"
-    free_bodies = {"bottle": 0.0}
+    free_bodies: ClassVar[dict[str, float]] = {"bottle": 0.0}
     max_seconds = 12.0
     lift_height = 0.1
 
@@ -163,7 +169,9 @@ class PickWaterBottle(Task):
 
     def sample(self, rng, **kwargs):
         (p,) = _scatter(rng, 1, ((0.4, 0.6), (-0.2, 0.2)), 0.0)
-        return EpisodeConfig(task=self.name, index=-1, poses=(("bottle", *p, rng.uniform(-np.pi, np.pi)),))
+        return EpisodeConfig(
+            task=self.name, index=-1, poses=(_pose("bottle", p, rng.uniform(-np.pi, np.pi)),)
+        )
 
     def plan(self, cfg):
         return (Pick("bottle", (0.0, 0.0, 0.125), None),)
@@ -198,7 +206,7 @@ def _tray_xml(color: str) -> str:
 
 class PickTomatoTray(Task):
     name = "ptt"
-    free_bodies = {"tomato": 0.028, "apple": 0.03}
+    free_bodies: ClassVar[dict[str, float]] = {"tomato": 0.028, "apple": 0.03}
     fixed_bodies = ("tray_yellow", "tray_blue")
     max_seconds = 15.0
     num_triplets = 24
@@ -214,7 +222,8 @@ class PickTomatoTray(Task):
             ' conaffinity="0" mass="0"/>',
         )
         apple = _free_body(
-            "apple", '<geom type="sphere" size="0.03" density="600" rgba="0.45 0.8 0.2 1" friction="1 0.01 0.001"/>'
+            "apple",
+            '<geom type="sphere" size="0.03" density="600" rgba="0.45 0.8 0.2 1" friction="1 0.01 0.001"/>',
         )
         return tomato + apple + _tray_xml("yellow") + _tray_xml("blue")
 
@@ -228,16 +237,16 @@ class PickTomatoTray(Task):
         avoid = [yellow, blue]
         (tomato,) = _scatter(rng, 1, ((0.36, 0.62), (-0.25, 0.25)), 0.17, avoid=avoid)
         poses = [
-            ("tomato", *tomato, rng.uniform(-np.pi, np.pi)),
-            ("tray_yellow", *yellow, rng.uniform(-0.3, 0.3)),
-            ("tray_blue", *blue, rng.uniform(-0.3, 0.3)),
+            _pose("tomato", tomato, rng.uniform(-np.pi, np.pi)),
+            _pose("tray_yellow", yellow, rng.uniform(-0.3, 0.3)),
+            _pose("tray_blue", blue, rng.uniform(-0.3, 0.3)),
         ]
         if distractor:
             (apple,) = _scatter(rng, 1, ((0.36, 0.62), (-0.25, 0.25)), 0.15, avoid=[*avoid, tomato])
-            poses.append(("apple", *apple, 0.0))
+            poses.append(_pose("apple", apple, 0.0))
         else:
-            poses.append(("apple", *DISTRACTOR_PARK, 0.0))
-        return tuple((n, float(x), float(y), float(yaw)) for n, x, y, yaw in poses)
+            poses.append(_pose("apple", DISTRACTOR_PARK, 0.0))
+        return tuple(poses)
 
     def sample(self, rng, tray: str | None = None, distractor_prob: float = 0.1, **kwargs):
         if tray is not None and tray not in TRAYS:
@@ -254,7 +263,9 @@ class PickTomatoTray(Task):
         out = []
         for t, poses in enumerate(triplets):
             for tray in TRAYS:
-                out.append(EpisodeConfig(task=self.name, index=len(out), poses=poses, tray=tray, distractor=t == 24))
+                out.append(
+                    EpisodeConfig(task=self.name, index=len(out), poses=poses, tray=tray, distractor=t == 24)
+                )
         return out
 
     def plan(self, cfg):
@@ -262,8 +273,8 @@ class PickTomatoTray(Task):
 
     def _in_tray(self, view, color: str) -> bool:
         rel = view.body_pos("tomato") - view.body_pos(f"tray_{color}")
-        x, y, z, w = view.body_quat(f"tray_{color}")
-        yaw = 2 * np.arctan2(z, w)
+        *_, z, w = view.body_quat(f"tray_{color}")
+        yaw = 2 * np.arctan2(z, w)  # trays only turn about z
         c, s = np.cos(yaw), np.sin(yaw)
         lx, ly = c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]
         return abs(lx) < TRAY_HALF[0] and abs(ly) < TRAY_HALF[1] and rel[2] < 0.06
@@ -297,7 +308,7 @@ def _ring_xml(name: str, rgba) -> str:
 
 class StackRingsPillar(Task):
     name = "srp"
-    free_bodies = {"ring_yellow": 0.0, "ring_red": 0.0}
+    free_bodies: ClassVar[dict[str, float]] = {"ring_yellow": 0.0, "ring_red": 0.0}
     fixed_bodies = ("pillar",)
     max_seconds = 30.0
     num_waypoints = 8
@@ -312,16 +323,21 @@ class StackRingsPillar(Task):
             f'<geom type="cylinder" size="0.012 {PILLAR_TOP / 2 - 0.0025}" pos="0 0 {PILLAR_TOP / 2 + 0.0025}"'
             ' rgba="0.55 0.42 0.3 1"/></body>'
         )
-        return pillar + _ring_xml("ring_yellow", (0.95, 0.8, 0.1, 1)) + _ring_xml("ring_red", (0.85, 0.15, 0.1, 1))
+        return (
+            pillar
+            + _ring_xml("ring_yellow", (0.95, 0.8, 0.1, 1))
+            + _ring_xml("ring_red", (0.85, 0.15, 0.1, 1))
+        )
 
     def sample(self, rng, **kwargs):
         pillar, yellow, red = _scatter(rng, 3, ((0.4, 0.62), (-0.24, 0.24)), 0.14)
         return EpisodeConfig(
             task=self.name,
             index=-1,
-            poses=tuple(
-                (n, float(p[0]), float(p[1]), float(rng.uniform(-np.pi, np.pi)) if n != "pillar" else 0.0)
-                for n, p in (("pillar", pillar), ("ring_yellow", yellow), ("ring_red", red))
+            poses=(
+                _pose("pillar", pillar, 0.0),
+                _pose("ring_yellow", yellow, rng.uniform(-np.pi, np.pi)),
+                _pose("ring_red", red, rng.uniform(-np.pi, np.pi)),
             ),
         )
 
@@ -352,7 +368,7 @@ CUPS = {"cup_a": (0.95, 0.95, 0.92, 1), "cup_b": (0.55, 0.75, 0.95, 1), "cup_c":
 
 class StackPaperCups(Task):
     name = "spc"
-    free_bodies = dict.fromkeys(CUPS, 0.0)
+    free_bodies: ClassVar[dict[str, float]] = dict.fromkeys(CUPS, 0.0)
     max_seconds = 30.0
     num_waypoints = 8
 
@@ -376,12 +392,15 @@ class StackPaperCups(Task):
         return EpisodeConfig(
             task=self.name,
             index=-1,
-            poses=tuple((n, float(p[0]), float(p[1]), float(rng.uniform(-np.pi, np.pi))) for n, p in zip(CUPS, pts)),
+            poses=tuple(_pose(n, p, rng.uniform(-np.pi, np.pi)) for n, p in zip(CUPS, pts, strict=True)),
         )
 
     def plan(self, cfg):
         grasp = (0.0, 0.0, CUP_HEIGHT - 0.028)
-        return (Pick("cup_b", grasp, "cup_a", CUP_HEIGHT + 0.012), Pick("cup_c", grasp, "cup_b", CUP_HEIGHT + 0.012))
+        return (
+            Pick("cup_b", grasp, "cup_a", CUP_HEIGHT + 0.012),
+            Pick("cup_c", grasp, "cup_b", CUP_HEIGHT + 0.012),
+        )
 
     def _placed(self, view, cup: str, base: str) -> bool:
         rel = view.body_pos(cup) - view.body_pos(base)
@@ -402,8 +421,9 @@ class StackPaperCups(Task):
         return reached == self.num_waypoints and self._placed(view, "cup_b", "cup_a")
 
 
-
-_TASKS: dict[str, Task] = {t.name: t for t in (PickWaterBottle(), PickTomatoTray(), StackRingsPillar(), StackPaperCups())}
+_TASKS: dict[str, Task] = {
+    t.name: t for t in (PickWaterBottle(), PickTomatoTray(), StackRingsPillar(), StackPaperCups())
+}
 
 
 def get_task(name: str) -> Task:

@@ -11,7 +11,9 @@ from traj2action.sim.env import SimEnv
 from traj2action.sim.scene import ALL_CAMERAS
 
 
-def write_views(task: str, out: str | Path, embodiment: str = "robot", size: int = 256, config_index: int = 0) -> list[Path]:
+def write_views(
+    task: str, out: str | Path, embodiment: str = "robot", size: int = 256, config_index: int = 0
+) -> list[Path]:
     """Render every camera of ``task`` at evaluation configuration ``config_index``; returns the files."""
     import matplotlib
 

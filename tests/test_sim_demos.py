@@ -1,0 +1,139 @@
+"""Scripted demonstrators, waypoint predicates, dataset collection and the sim CLI."""
+
+from __future__ import annotations
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+
+from traj2action.constants import ACTION, HAND_KEYPOINTS_3D, STATE, TASKS, TRAJECTORY_STATE
+from traj2action.geometry import apply_delta
+from traj2action.sim import collect, make_env
+from traj2action.sim.collect import CAMERAS_META, KEYPOINTS_2D_PREFIX, project
+from traj2action.sim.experts import make_expert
+
+
+def _demo(task: str, embodiment: str, seed: int, options=None):
+    env = make_env(task, embodiment=embodiment, image_size=16, render=False)
+    env.reset(seed=seed, options=options)
+    expert = make_expert(env, np.random.default_rng(seed))
+    history = []
+    while True:
+        _, _, terminated, truncated, info = env.step(expert.act())
+        history.append(info["waypoints"])
+        if terminated or truncated:
+            return info, history
+
+
+LONG = pytest.mark.slow  # the two-step tasks take 5-15 s per demo on this CPU
+
+
+@pytest.mark.parametrize(
+    "task", ["pwb", "ptt", pytest.param("srp", marks=LONG), pytest.param("spc", marks=LONG)]
+)
+@pytest.mark.parametrize("embodiment", ["robot", "human"])
+def test_scripted_demo_succeeds(task, embodiment):
+    for seed in (1, 2):
+        info, _ = _demo(task, embodiment, seed)
+        assert info["success"], (task, embodiment, seed, info)
+
+
+def test_human_is_faster_than_robot():
+    robot = len(_demo("ptt", "robot", 3)[1])
+    human = len(_demo("ptt", "human", 3)[1])
+    assert 2.0 < robot / human < 4.5
+
+
+@pytest.mark.parametrize("task", [pytest.param("srp", marks=LONG), "spc"])
+def test_waypoints_fire_in_order(task):
+    info, history = _demo(task, "robot", 0, options={"config_index": 0})
+    assert info["success"] and history[-1] == 8
+    assert all(b >= a for a, b in itertools.pairwise(history))
+    first = [next(i for i, h in enumerate(history) if h >= k) for k in range(1, 9)]
+    assert first == sorted(first)
+    # Grasping comes after touching, and the second object is only touched after the first is placed.
+    assert first[1] > first[0] and first[4] > first[3] and first[5] > first[4]
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_do_nothing_reaches_nothing(task):
+    env = make_env(task, image_size=16, render=False, max_seconds=2.0)
+    env.reset(options={"config_index": 0})
+    while True:
+        _, _, terminated, truncated, info = env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        if terminated or truncated:
+            break
+    assert truncated and not info["success"] and info["waypoints"] == 0
+
+
+def test_collect_robot_reads_back(tmp_path):
+    from traj2action.data import Dataset
+
+    summary = collect("pwb", "robot", 2, tmp_path / "r", seed=0, image_size=16, progress=False)
+    assert summary["episodes"] == 2
+    ds = Dataset(tmp_path / "r")
+    assert ds.embodiment == "robot" and ds.num_episodes == 2
+    ep = ds.episode(0)
+    s, a = ep[STATE], ep[ACTION]
+    pos, quat = apply_delta(s[:-1, :3], s[:-1, 3:7], a[:-1, :6])
+    np.testing.assert_allclose(pos, s[1:, :3], atol=1e-5)
+    np.testing.assert_allclose(np.abs(np.sum(quat * s[1:, 3:7], axis=-1)), 1.0, atol=1e-5)
+    assert set(np.unique(a[:, 6])) <= {-1.0, 1.0}
+    np.testing.assert_allclose(ep[TRAJECTORY_STATE], s[:, :3])
+    assert ds.episode_frames("observation.images.ego", 0).shape == (len(s), 16, 16, 3)
+    row = ds.episodes[0]
+    assert row["collect_time_s"] == pytest.approx(len(s) / 30) and row["reset_time_s"] > 0
+    assert ds.episode_task(0) == "pick up the water bottle"
+
+
+def test_collect_human_reads_back(tmp_path):
+    from traj2action.data import Dataset
+
+    collect("ptt", "human", 1, tmp_path / "h", seed=0, image_size=16, tray="blue", progress=False)
+    ds = Dataset(tmp_path / "h")
+    assert ds.embodiment == "human" and ACTION not in ds.features
+    assert ds.episode_task(0).endswith("blue tray")
+    ep = ds.episode(0)
+    kp = ep[HAND_KEYPOINTS_3D]
+    np.testing.assert_allclose(0.5 * (kp[:, 16] + kp[:, 17]), ep[TRAJECTORY_STATE], atol=1e-5)
+    cams = json.loads((tmp_path / "h" / CAMERAS_META).read_text())["cameras"]
+    for cam in ("left", "top", "side_left", "side_right"):
+        np.testing.assert_allclose(
+            ep[f"{KEYPOINTS_2D_PREFIX}{cam}"][5], project(kp[5].astype(float), cams[cam]), atol=1e-3
+        )
+        assert ds.episode_frames(f"observation.images.{cam}", 0).shape[1:] == (16, 16, 3)
+
+
+def test_projection_matches_rendering():
+    """A keypoint projected with cameras.json lands on the rendered hand (pixel convention check)."""
+    env = make_env("pwb", embodiment="human", image_size=64, render=False)
+    env.reset(options={"config_index": 0})
+    cam = env.camera_parameters()["top"]
+    img = env.render_camera("top").astype(int)
+    skin = np.abs(img - [222, 176, 148]).sum(-1) < 60
+    ys, xs = np.nonzero(skin)
+    assert len(xs) > 5
+    wrist_uv = project(env.agent.keypoints()[[0, 4]], cam)
+    assert (
+        xs.min() - 3 <= wrist_uv[:, 0].mean() <= xs.max() + 3
+        and ys.min() - 3 <= wrist_uv[:, 1].mean() <= ys.max() + 3
+    )
+
+
+def test_collect_tray_only_for_ptt(tmp_path):
+    with pytest.raises(ValueError, match="tray"):
+        collect("pwb", "robot", 1, tmp_path / "x", tray="blue", progress=False)
+
+
+def test_cli_view_and_replay(tmp_path):
+    from traj2action.cli.main import main
+
+    assert main(["sim", "view", "--task", "spc", "--out", str(tmp_path / "v"), "--size", "32"]) in (0, None)
+    assert (tmp_path / "v" / "spc_robot.png").exists() and (tmp_path / "v" / "spc_robot_ego.png").exists()
+    collect("pwb", "human", 1, tmp_path / "h", seed=0, image_size=16, progress=False)
+    assert main(
+        ["sim", "replay", str(tmp_path / "h"), "--episode", "0", "--out", str(tmp_path / "r.mp4")]
+    ) in (0, None)
+    assert (tmp_path / "r.mp4").stat().st_size > 0
