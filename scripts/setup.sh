@@ -26,5 +26,8 @@ stamp=.venv/.installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "[setup] installing traj2action and its dependencies into .venv"
   .venv/bin/pip install -q -e '.[dev]'
+  # The stock openpi client is a test peer for the policy server's protocol. It pins numpy<2, which
+  # its websocket client does not need, so it is installed without its dependencies.
+  .venv/bin/pip install -q --no-deps openpi-client==0.1.2
   touch "$stamp"
 fi
