@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -131,3 +133,68 @@ def fake_detections(
         uv[~seen] = np.nan
         out[:, v, :, :2], out[:, v, :, 2] = uv, conf
     return out
+
+
+def draw_skeleton(image: np.ndarray, uv: np.ndarray, conf: np.ndarray) -> np.ndarray:
+    """Draw MANO-21 keypoints (21, 2) with confidence > 0 as dots and bones, so synthetic videos show the hand."""
+    out = image.copy()
+    bones = [(0, c) for c in (1, 4, 7, 10, 13)] + [
+        (c + i, c + i + 1) for c in (1, 4, 7, 10, 13) for i in range(2)
+    ]
+    bones += [(3, 17), (6, 18), (9, 20), (12, 19), (15, 16)]
+    for a, b in bones:
+        if conf[a] > 0 and conf[b] > 0:
+            cv2.line(
+                out,
+                tuple(np.round(uv[a]).astype(int)),
+                tuple(np.round(uv[b]).astype(int)),
+                (230, 180, 150),
+                2,
+            )
+    for p, c in zip(uv, conf, strict=True):
+        if c > 0:
+            cv2.circle(out, tuple(np.round(p).astype(int)), 2, (255, 80, 40), -1)
+    return out
+
+
+def synthetic_session(
+    root: str | Path,
+    layer: ManoLayer,
+    cameras: Sequence[Camera],
+    num_frames: int,
+    fps: float = 30.0,
+    noise_px: float = 2.0,
+    missing: float = 0.1,
+    seed: int = 0,
+    with_keypoints: bool = True,
+) -> tuple[Path, HandMotion, np.ndarray]:
+    """Write a session (docs/hand.md) of generated MANO motion seen by ``cameras`` (the first is ``left``),
+    plus an ego view. Returns the session path, the ground truth and the detections (T, V, 21, 3) in
+    MANO-21 order; ``with_keypoints`` also stores them as the session's ``keypoints_2d.npz``."""
+    from .mano import MEDIAPIPE_TO_MANO21, endpoint
+    from .session import SessionMeta, SessionWriter
+
+    motion = hand_motion(layer, num_frames, fps, seed)
+    det = fake_detections(motion.keypoints_3d, cameras, noise_px, missing, seed + 1)
+    names = tuple(c.name for c in cameras)
+    meta = SessionMeta(
+        fps=fps, task="synthetic hand motion", static_cameras=names, left_camera=names[0], ego_camera="ego"
+    )
+    writer = SessionWriter(root, meta)
+    w, h = cameras[0].image_size
+    for t in range(num_frames):
+        frames = {}
+        for v, cam in enumerate(cameras):
+            uv = cam.project(motion.keypoints_3d[t])
+            frames[cam.name] = draw_skeleton(
+                np.full((cam.image_size[1], cam.image_size[0], 3), 40, np.uint8), uv, det[t, v, :, 2]
+            )
+        frames["ego"] = np.full((h, w, 3), 20 + (t * 7) % 200, np.uint8)
+        writer.add(frames, t / fps)
+    kp = (
+        {c.name: det[:, v][:, list(MEDIAPIPE_TO_MANO21)] for v, c in enumerate(cameras)}
+        if with_keypoints
+        else None
+    )
+    truth = {"endpoint": endpoint(motion.keypoints_3d), "keypoints_3d": motion.keypoints_3d}
+    return writer.close(keypoints_2d=kp, ground_truth=truth), motion, det
