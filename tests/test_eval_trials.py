@@ -80,8 +80,12 @@ def test_gripper_commands_go_through_hysteresis():
 
 def test_trial_range_and_untrained_task_are_refused():
     assert trial_indices(EvalConfig(trials=3, first_config=47)) == [47, 48, 49]
+    assert trial_indices(EvalConfig(configs=(3, 9))) == [3, 9]
+    with pytest.raises(ValueError, match="in 0..49"):
+        trial_indices(EvalConfig(configs=(50,)))
     with pytest.raises(ValueError, match="outside the 50"):
         trial_indices(EvalConfig(trials=5, first_config=48))
     with pytest.raises(ValueError, match="not on task 'srp'"):
-        check_trained_for("srp", [0, 1], ["pick up the water bottle"], "ckpt")
-    check_trained_for("srp", [0], None, "ckpt")  # checkpoints without a data summary are not refused
+        check_trained_for("srp", ["pick up the water bottle"], "ckpt")
+    check_trained_for("srp", None, "ckpt")  # checkpoints without a data summary are not refused
+    check_trained_for("ptt", ["pick up the tomato and put it in the yellow tray"], "ckpt")  # zero-shot prompts

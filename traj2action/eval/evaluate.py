@@ -29,6 +29,7 @@ NUM_CONFIGS = 50
 class EvalConfig:
     trials: int = NUM_CONFIGS  # the first ``trials`` of the task's fixed configurations
     first_config: int = 0
+    configs: tuple[int, ...] | None = None  # explicit configuration indices (overrides trials/first_config)
     execute_steps: int = 10  # actions executed from each predicted chunk
     max_steps: int | None = None  # actions per trial; None: the task's time limit at control_hz
     control_hz: float = 30.0
@@ -38,6 +39,11 @@ class EvalConfig:
 
 
 def trial_indices(cfg: EvalConfig) -> list[int]:
+    if cfg.configs is not None:
+        bad = [k for k in cfg.configs if not 0 <= k < NUM_CONFIGS]
+        if bad or not cfg.configs:
+            raise ValueError(f"configs {list(cfg.configs)} must be a non-empty list of indices in 0..49")
+        return list(cfg.configs)
     if cfg.trials < 1 or cfg.first_config < 0 or cfg.first_config + cfg.trials > NUM_CONFIGS:
         raise ValueError(
             f"trials {cfg.first_config}..{cfg.first_config + cfg.trials - 1} are outside the {NUM_CONFIGS} "
@@ -122,17 +128,18 @@ def task_metric(task: str) -> str:
     return "task_progress" if get_task(task).num_waypoints > 0 else "success_rate"
 
 
-def check_trained_for(
-    task: str, trials: Sequence[int], trained_tasks: Sequence[str] | None, source: str
-) -> None:
-    """Refuse to evaluate a checkpoint on a task none of whose trial prompts it was trained on."""
+def check_trained_for(task: str, trained_tasks: Sequence[str] | None, source: str) -> None:
+    """Refuse to evaluate a checkpoint on a task none of whose prompts it was trained on.
+
+    The check is per task, not per prompt: a PTT policy trained on yellow-tray prompts may be scored on
+    blue-tray ones (the zero-shot experiment).
+    """
     from traj2action.sim import eval_configs, get_task
 
     if not trained_tasks:
         return
     t = get_task(task)
-    configs = eval_configs(task)
-    prompts = sorted({t.text(configs[k]) for k in trials})
+    prompts = sorted({t.text(c) for c in eval_configs(task)})
     if not set(prompts) & set(trained_tasks):
         raise ValueError(
             f"{source} was trained on tasks {sorted(trained_tasks)}, not on task {task!r} "
@@ -166,9 +173,9 @@ def evaluate_checkpoint(
     sim_task = get_task(task)  # unknown names fail here, listing the tasks
     if cfg.max_steps is None:
         cfg = dataclasses.replace(cfg, max_steps=round(sim_task.max_seconds * cfg.control_hz))
-    trials = trial_indices(cfg)
+    trial_indices(cfg)  # a bad trial range fails before anything is loaded
     summary_in = ck.load_data_summary(path)
-    check_trained_for(task, trials, summary_in.get("tasks"), str(path))
+    check_trained_for(task, summary_in.get("tasks"), str(path))
     policy = load_policy(path)
     mcfg = policy.cfg
     robot = (make_robot or make_sim_robot)(task, mcfg.vision.image_size, cfg.control_hz)

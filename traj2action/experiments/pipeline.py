@@ -46,7 +46,10 @@ class RunSpec:
     variant: str
     robot: tuple[DataSpec, ...]
     human: tuple[DataSpec, ...] = ()
+    label: str = ""  # the paper's row this run reproduces (experiments)
+    tags: tuple[tuple[str, object], ...] = ()  # extra table columns, e.g. (("human_fps", 30),)
     eval_task: str = "pwb"
+    eval_configs: tuple[int, ...] | None = None  # explicit fixed configurations (default: the first trials)
     steps: int | None = None
     seed: int = 0
     overrides: tuple[str, ...] = ()
@@ -126,14 +129,23 @@ def ensure_evaluated(
     """Evaluate the run's final checkpoint on ``spec.eval_task`` (skipped if the same evaluation exists)."""
     from traj2action.eval.evaluate import EvalConfig, evaluate_checkpoint
 
+    if spec.eval_configs is not None:
+        eval_fields = {**eval_fields, "configs": tuple(spec.eval_configs)}
     cfg = EvalConfig(trials=spec.trials, **eval_fields)
     out = Path(run_dir) / f"eval_{spec.eval_task}"
     report_path = out / "report.json"
     if report_path.is_file():
         report = json.loads(report_path.read_text())
-        if report.get("config", {}).get("trials") == cfg.trials:
+        wanted = {k: v for k, v in dataclasses.asdict(cfg).items() if not (k == "max_steps" and v is None)}
+        saved = report.get("config", {})
+        if all(_same(saved.get(k), v) for k, v in wanted.items()):
             return report
     return evaluate_checkpoint(run_dir, spec.eval_task, out, cfg, progress=progress)
+
+
+def _same(a: Any, b: Any) -> bool:
+    """JSON round-trips turn tuples into lists."""
+    return list(a) == list(b) if isinstance(a, list | tuple) and isinstance(b, list | tuple) else a == b
 
 
 def result_row(run_dir: Path, spec: RunSpec, report: dict[str, Any]) -> dict[str, Any]:
@@ -143,7 +155,9 @@ def result_row(run_dir: Path, spec: RunSpec, report: dict[str, Any]) -> dict[str
     s = report["summary"]
     return {
         "run": spec.name,
+        "label": spec.label,
         "variant": spec.variant,
+        **dict(spec.tags),
         "task": spec.eval_task,
         "robot_demos": data.get("robot_episodes"),
         "human_demos": data.get("human_episodes"),

@@ -1,0 +1,54 @@
+"""Experiment suites: definitions, a tiny zero-shot suite end to end, docs/results.md sections."""
+
+import json
+
+import pytest
+
+from traj2action.experiments.runner import run_suite, update_results_md
+from traj2action.experiments.suites import SUITES, blue_tray_configs, suite_runs
+
+
+def test_suite_definitions():
+    main = suite_runs("main", "cpu")
+    assert len(main) == 16 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
+    for task in ("pwb", "srp"):
+        robot = {s.robot for s in main if s.eval_task == task}
+        assert len(robot) == 1  # every variant of a task trains on the same robot data
+    fps = suite_runs("fps", "cpu")
+    assert {dict(s.tags)["human_fps"] for s in fps} == {30, 15, 10} and len(fps) == 9
+    zs = suite_runs("zero-shot", "cpu")
+    assert all(d.tray == "yellow" for s in zs for d in s.robot)
+    assert zs[1].eval_configs == blue_tray_configs() and 0 < len(blue_tray_configs()) < 50
+    scaling = [sum(d.episodes for d in s.human) for s in suite_runs("scaling", "cpu")]
+    assert scaling == sorted(scaling) and scaling[0] == 0
+    for name in SUITES:
+        names = [s.name for s in suite_runs(name, "tiny")]
+        assert len(names) == len(set(names))
+    with pytest.raises(ValueError, match="unknown experiment"):
+        suite_runs("ablation", "cpu")
+
+
+def test_results_md_sections_are_replaced_not_duplicated(tmp_path):
+    md = tmp_path / "results.md"
+    update_results_md(md, "main", "## main\nold")
+    update_results_md(md, "fps", "## fps\nkeep")
+    update_results_md(md, "main", "## main\nnew")
+    text = md.read_text()
+    assert (
+        text.count("<!-- experiment:main -->") == 1 and "new" in text and "old" not in text and "keep" in text
+    )
+
+
+def test_tiny_zero_shot_suite_end_to_end(tmp_path):
+    md = tmp_path / "docs" / "results.md"
+    result = run_suite("zero-shot", tmp_path / "out", "tiny", results_md=md, progress=False)
+    rows = result["rows"]
+    assert [r["run"] for r in rows] == ["zs_baseline", "zs_traj_human"]
+    assert rows[1]["paper"] == 12 and rows[0]["paper"] is None
+    assert all(r["trials"] == 2 for r in rows)
+    saved = json.loads((tmp_path / "out" / "zero-shot" / "results.json").read_text())
+    assert saved["rows"][1]["command"].startswith("traj2action train")
+    assert (tmp_path / "docs" / "results" / "zero-shot.png").is_file()
+    assert "zs_traj_human" in md.read_text()
+    again = run_suite("zero-shot", tmp_path / "out", "tiny", results_md=md, progress=False)
+    assert again["wall_s"] < result["wall_s"]  # finished runs are skipped

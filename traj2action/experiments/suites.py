@@ -1,0 +1,194 @@
+"""The paper's experiments as lists of runs (issue 6), at a scale this CPU can train.
+
+Every suite uses the simulation's scripted demonstrators; robot data is scarce on purpose (the paper's
+regime: a few hundred robot demos for a 2B-parameter model; here a few dozen for a small one). Each run
+carries a ``label`` naming the paper's row it reproduces, so tables put the paper's figure beside ours.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from traj2action.config import frozen
+
+from .pipeline import DataSpec, RunSpec
+
+TASK_IDS = ("pwb", "ptt", "srp", "spc")
+
+
+@frozen
+class SuiteScale:
+    robot_demos: int
+    human_demos: int
+    preset: str
+    steps: int
+    trials: int
+    image_size: int
+    overrides: tuple[str, ...] = ()
+
+
+SCALES = {
+    # A few minutes of training per run on 2 CPU cores: object poses instead of images (docs/results.md).
+    "cpu": SuiteScale(
+        robot_demos=30,
+        human_demos=90,
+        preset="sim-state",
+        steps=1500,
+        trials=50,
+        image_size=96,
+        overrides=("save_every=500",),
+    ),
+    # Smoke test of the suite definitions.
+    "tiny": SuiteScale(
+        robot_demos=2,
+        human_demos=2,
+        preset="tiny",
+        steps=2,
+        trials=2,
+        image_size=32,
+        overrides=("save_every=2",),
+    ),
+}
+
+
+def _data(task: str, who: str, n: int, scale: SuiteScale, tray: str | None = None) -> DataSpec:
+    # Human sets come from another seed than robot sets, so the two never replay one episode layout.
+    seed = 1 if who == "human" else 0
+    return DataSpec(task=task, embodiment=who, episodes=n, seed=seed, image_size=scale.image_size, tray=tray)
+
+
+def _run(scale: SuiteScale, name: str, label: str, variant: str, task: str, robot, human=(), **kw) -> RunSpec:
+    return RunSpec(
+        name=name,
+        label=label,
+        preset=scale.preset,
+        variant=variant,
+        robot=tuple(robot),
+        human=tuple(human),
+        eval_task=task,
+        steps=scale.steps,
+        overrides=(*scale.overrides, *kw.pop("overrides", ())),
+        trials=scale.trials,
+        **kw,
+    )
+
+
+def suite_main(scale: SuiteScale) -> list[RunSpec]:
+    """Baseline / +trajectory expert (robot only) / +trajectory expert + human / naive co-training, per task,
+    the same robot data for every variant."""
+    runs = []
+    for task in TASK_IDS:
+        robot = [_data(task, "robot", scale.robot_demos, scale)]
+        human = [_data(task, "human", scale.human_demos, scale)]
+        runs += [
+            _run(scale, f"{task}_baseline", "baseline_pi0", "baseline", task, robot),
+            _run(scale, f"{task}_traj_robot", "traj_expert_robot_only", "traj2action", task, robot),
+            _run(scale, f"{task}_traj_human", "traj_expert_with_human", "traj2action", task, robot, human),
+            _run(scale, f"{task}_naive", "naive_cotrain", "naive_cotrain", task, robot, human),
+        ]
+    return runs
+
+
+def suite_scaling(scale: SuiteScale) -> list[RunSpec]:
+    """PTT success as human demos grow from 0 to all, at fixed robot data."""
+    robot = [_data("ptt", "robot", scale.robot_demos, scale)]
+    runs = [_run(scale, "ptt_human_0", "human_0", "traj2action", "ptt", robot, tags=(("human_demos", 0),))]
+    for n in sorted({max(1, round(scale.human_demos * frac)) for frac in (0.25, 0.5, 1.0)}):
+        human = [_data("ptt", "human", n, scale)]
+        runs.append(
+            _run(
+                scale,
+                f"ptt_human_{n}",
+                f"human_{n}",
+                "traj2action",
+                "ptt",
+                robot,
+                human,
+                tags=(("human_demos", n),),
+            )
+        )
+    return runs
+
+
+def suite_substitution(scale: SuiteScale) -> list[RunSpec]:
+    """Fewer robot demos plus human demos against robot-only; collection minutes come from the datasets."""
+    full = [_data("ptt", "robot", scale.robot_demos, scale)]
+    fewer = [
+        _data("ptt", "robot", max(1, round(scale.robot_demos * 270 / 408)), scale)
+    ]  # the paper's 270/408
+    runs = [
+        _run(scale, "sub_full_baseline", "baseline", "baseline", "ptt", full),
+        _run(scale, "sub_full_traj", "traj_expert", "traj2action", "ptt", full),
+    ]
+    for n in sorted(
+        {max(1, round(scale.human_demos * frac)) for frac in (120 / 635, 240 / 635, 1.0)}
+    ):  # paper: of 635
+        human = [_data("ptt", "human", n, scale)]
+        runs.append(_run(scale, f"sub_fewer_human_{n}", "traj_expert", "traj2action", "ptt", fewer, human))
+    return runs
+
+
+def suite_fps(scale: SuiteScale) -> list[RunSpec]:
+    """The grid of human vs robot trajectory sampling fps (the datasets record at 30 fps)."""
+    robot = [_data("ptt", "robot", scale.robot_demos, scale)]
+    human = [_data("ptt", "human", scale.human_demos, scale)]
+    runs = []
+    for hf in (30, 15, 10):
+        for rf in (30, 10, 5):
+            runs.append(
+                _run(
+                    scale,
+                    f"fps_h{hf}_r{rf}",
+                    f"h{hf}_r{rf}",
+                    "traj2action",
+                    "ptt",
+                    robot,
+                    human,
+                    overrides=(f"data.human_trajectory_fps={hf}", f"data.robot_trajectory_fps={rf}"),
+                    tags=(("human_fps", hf), ("robot_fps", rf)),
+                )
+            )
+    return runs
+
+
+def blue_tray_configs() -> tuple[int, ...]:
+    from traj2action.sim import eval_configs
+
+    return tuple(k for k, c in enumerate(eval_configs("ptt")) if c.tray == "blue")
+
+
+def suite_zero_shot(scale: SuiteScale) -> list[RunSpec]:
+    """PTT with robot demos for the yellow tray only and human demos for both; scored on blue-tray prompts."""
+    robot = [_data("ptt", "robot", scale.robot_demos, scale, tray="yellow")]
+    human = [_data("ptt", "human", scale.human_demos, scale)]
+    blue = blue_tray_configs()[: scale.trials]
+    return [
+        _run(scale, "zs_baseline", "baseline", "baseline", "ptt", robot, eval_configs=blue),
+        _run(
+            scale,
+            "zs_traj_human",
+            "traj_expert_with_human",
+            "traj2action",
+            "ptt",
+            robot,
+            human,
+            eval_configs=blue,
+        ),
+    ]
+
+
+SUITES: dict[str, Callable[[SuiteScale], list[RunSpec]]] = {
+    "main": suite_main,
+    "scaling": suite_scaling,
+    "substitution": suite_substitution,
+    "fps": suite_fps,
+    "zero-shot": suite_zero_shot,
+}
+
+
+def suite_runs(name: str, scale: str) -> list[RunSpec]:
+    if name not in SUITES:
+        raise ValueError(f"unknown experiment {name!r}; experiments: {', '.join(SUITES)}")
+    if scale not in SCALES:
+        raise ValueError(f"unknown scale {scale!r}; scales: {', '.join(SCALES)}")
+    return SUITES[name](SCALES[scale])
