@@ -228,14 +228,20 @@ def test_realsense_stops_delivering_then_camera_error(monkeypatch):
     rs, _ = fake_realsense(frames=3)
     monkeypatch.setitem(sys.modules, "pyrealsense2", rs)
     cam = make_camera(
-        CameraConfig(name="ego", backend="realsense", serial="123", width=8, height=6, timeout_s=0.1)
+        CameraConfig(name="ego", backend="realsense", serial="123", width=8, height=6, timeout_s=0.3)
     )
     cam.connect()
     cam.read()
-    time.sleep(0.3)
     with pytest.raises(CameraError, match=r"'ego'.*no new frame"):
-        cam.read()
+        read_until_error(cam)
     cam.disconnect()
+
+
+def read_until_error(cam, seconds=5.0):
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        cam.read()
+        time.sleep(0.02)
 
 
 def test_realsense_unknown_serial_is_a_camera_error(monkeypatch):
@@ -280,14 +286,13 @@ def test_opencv_camera_converts_bgr_and_detects_unplugging(monkeypatch):
     monkeypatch.setattr(cv2, "VideoCapture", FakeCapture)
     with pytest.raises(CameraError, match="cannot open device '0'"):
         OpenCVCamera(CameraConfig(name="left", device="0")).connect()
-    cam = OpenCVCamera(CameraConfig(name="left", device="2", width=8, height=6, timeout_s=0.2))
+    cam = OpenCVCamera(CameraConfig(name="left", device="2", width=8, height=6, timeout_s=1.0))
     cam.connect()
     img = cam.read()
     assert img[0, 0].tolist() == [0, 0, 255]  # RGB now
     assert cam._cap.props[cv2.CAP_PROP_FRAME_WIDTH] == 8
-    time.sleep(0.3)
     with pytest.raises(CameraError, match="returned no frame"):
-        cam.read()
+        read_until_error(cam)
     cam.disconnect()
 
 

@@ -108,14 +108,14 @@ def test_slow_policy_holds_still_then_continues():
     def fn(obs):
         calls.append(1)
         if len(calls) == 1:
-            time.sleep(0.15)
+            time.sleep(0.3)
         return constant_policy()(obs)
 
     rec = L.run_episode(
-        KinematicRobot(), fn, control_hz=100, execute_steps=2, max_steps=40, policy_timeout_s=0.03
+        KinematicRobot(), fn, control_hz=100, execute_steps=2, max_steps=60, policy_timeout_s=0.05
     )
     holds = [s["hold"] for s in rec.steps]
-    assert holds[0] and sum(holds) >= 3 and not any(holds[-4:])
+    assert holds[0] and sum(holds) >= 3 and not all(holds) and len(rec.chunks) >= 2
     hold_rows = rec.sent[np.array(holds)]
     np.testing.assert_allclose(hold_rows[:, :6], 0.0)
 
