@@ -102,6 +102,13 @@ def test_resume_with_other_config_is_refused(tmp_path):
         train(_cfg("steps=2", "optim.lr=3e-4"), tmp_path / "r", _data(), progress=False)
 
 
+def test_out_dir_that_is_not_a_run_is_refused(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="not a training run"):
+        train(_cfg("steps=1"), tmp_path, _data(), progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
 def test_killed_save_is_never_loaded(tmp_path, monkeypatch):
     run = tmp_path / "r"
     train(_cfg("steps=1"), run, _data(), progress=False)

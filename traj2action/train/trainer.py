@@ -56,6 +56,10 @@ def check_resume_config(run_dir: Path, cfg: TrainConfig, data_summary: Mapping[s
     """Refuse to resume a run with a different training setup or different data (naming what differs)."""
     saved_path = Path(run_dir) / ck.TRAIN_CONFIG
     if not saved_path.exists():
+        if Path(run_dir).is_dir() and any(Path(run_dir).iterdir()):
+            raise ConfigError(
+                f"{run_dir} exists and is not a training run (no {ck.TRAIN_CONFIG}); choose another --out"
+            )
         return
     saved = from_dict(TrainConfig, json.loads(saved_path.read_text()))
     changed = [d for d in diff(saved, cfg) if d.split(":")[0] not in RESUMABLE_FIELDS]
