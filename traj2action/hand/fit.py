@@ -34,7 +34,7 @@ class FitConfig:
     lr_end: float = 0.08
     iterations_first: int = 60  # a chunk's first frame (or one after a gap), from the neutral pose
     iterations_later: int = 20  # later frames, warm-started from the previous frame
-    chunk_length: int = 30  # frames per chunk; the chunks of a sequence are fitted side by side
+    chunk_length: int = 10  # frames per chunk; the chunks of a sequence are fitted side by side
     min_confidence: float = 0.3  # keypoints below this are masked
     min_keypoints: int = 8  # confident keypoints a view needs to count as usable
     min_views: int = 2  # usable views a frame needs to be fitted
