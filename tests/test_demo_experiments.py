@@ -10,7 +10,8 @@ from traj2action.experiments.suites import SUITES, blue_tray_configs, suite_runs
 
 def test_suite_definitions():
     main = suite_runs("main", "cpu")
-    assert len(main) == 16 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
+    assert len(main) == 18 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
+    assert [s.preset for s in main].count("sim") == 2  # the image-based PWB pair
     for task in ("pwb", "srp"):
         robot = {s.robot for s in main if s.eval_task == task}
         assert len(robot) == 1  # every variant of a task trains on the same robot data

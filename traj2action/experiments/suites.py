@@ -7,6 +7,7 @@ carries a ``label`` naming the paper's row it reproduces, so tables put the pape
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 from traj2action.config import frozen
@@ -25,6 +26,8 @@ class SuiteScale:
     trials: int
     image_size: int
     overrides: tuple[str, ...] = ()
+    image_preset: str = "sim"  # the image-based PWB pair kept beside the state-based suite
+    image_steps: int = 1000
 
 
 SCALES = {
@@ -86,6 +89,19 @@ def suite_main(scale: SuiteScale) -> list[RunSpec]:
             _run(scale, f"{task}_traj_human", "traj_expert_with_human", "traj2action", task, robot, human),
             _run(scale, f"{task}_naive", "naive_cotrain", "naive_cotrain", task, robot, human),
         ]
+    # Images (the paper's setting) on PWB only: this CPU trains the image preset ~5x slower (docs/results.md).
+    robot = [_data("pwb", "robot", scale.robot_demos, scale)]
+    human = [_data("pwb", "human", scale.human_demos, scale)]
+    image = {"preset": scale.image_preset, "steps": scale.image_steps}
+    runs += [
+        dataclasses.replace(
+            _run(scale, "pwb_img_baseline", "baseline_pi0", "baseline", "pwb", robot), **image
+        ),
+        dataclasses.replace(
+            _run(scale, "pwb_img_traj_human", "traj_expert_with_human", "traj2action", "pwb", robot, human),
+            **image,
+        ),
+    ]
     return runs
 
 
