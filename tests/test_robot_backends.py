@@ -373,3 +373,24 @@ def test_terminal_keys_from_a_pipe():
     keys.disconnect()
     os.close(w)
     assert got == {START, STOP}
+
+
+def test_stop_key_sets_the_stop_event_and_ends_the_loop():
+    import threading
+
+    from traj2action.robot.kinematic import KinematicRobot
+
+    r, w = os.pipe()
+    stop = threading.Event()
+    keys = TerminalKeys(os.fdopen(r, "r"), stop=stop)
+    keys.connect()
+    timer = threading.Timer(0.1, os.write, (w, b"q"))
+    timer.start()
+
+    def policy(obs):
+        return {"action": np.zeros((5, 7))}
+
+    rec = L.run_episode(KinematicRobot(), policy, control_hz=100, max_steps=2000, stop=stop)
+    keys.disconnect()
+    os.close(w)
+    assert rec.stop_reason == L.STOPPED and len(rec.sent) < 2000

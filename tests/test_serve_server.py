@@ -108,6 +108,26 @@ def test_oversized_message_gets_an_error_and_the_connection_lives(port):
         assert client.infer(make_obs())["action"].shape == (H, 7)
 
 
+def test_openpi_prompt_key_is_accepted_as_the_task(port):
+    obs = make_obs()
+    obs["prompt"] = obs.pop(C.TASK)
+    with PolicyClient(f"127.0.0.1:{port}") as client:
+        assert client.infer(obs)["action"].shape == (H, 7)
+
+
+def test_frame_beyond_the_hard_limit_closes_only_that_connection(port):
+    import websockets
+
+    with wsc.connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
+        ws.recv()
+        ws.send(b"\x00" * 900_000)  # > 4 x max_message_bytes
+        with pytest.raises(websockets.ConnectionClosed) as e:
+            ws.recv(timeout=10)
+        assert e.value.rcvd.code == 1009
+    with PolicyClient(f"127.0.0.1:{port}") as client:
+        assert client.infer(make_obs())["action"].shape == (H, 7)
+
+
 def test_health_check(port):
     import urllib.request
 

@@ -77,8 +77,15 @@ def _run(args: argparse.Namespace) -> int:
     summaries = []
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
+    keys = None
     try:
         with stop_on_sigint() as stop:
+            if realtime and sys.stdin.isatty():
+                from traj2action.robot.teleop import TerminalKeys
+
+                keys = TerminalKeys(stop=stop)
+                keys.connect()
+                print("[run] press q (or Ctrl-C) to stop", file=sys.stderr)
             for k in range(args.episodes):
                 if stop.is_set():
                     break
@@ -91,6 +98,8 @@ def _run(args: argparse.Namespace) -> int:
                 if args.out:
                     save_record(args.out / f"episode_{k:03d}.npz", rec)
     finally:
+        if keys is not None:
+            keys.disconnect()
         robot.disconnect()
         client.close()
     result = {

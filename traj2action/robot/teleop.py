@@ -67,10 +67,14 @@ class SpaceMouse:
 
 
 class TerminalKeys:
-    """Single key presses from the terminal (no Enter), read on a thread; ``poll()`` drains them."""
+    """Single key presses from the terminal (no Enter), read on a thread; ``poll()`` drains them.
 
-    def __init__(self, stream=None):
+    ``stop``: an event set as soon as the stop key is pressed (ends a control loop mid-episode).
+    """
+
+    def __init__(self, stream=None, stop: threading.Event | None = None):
         self.stream = stream or sys.stdin
+        self.stop = stop
         self._queue: queue.Queue[str] = queue.Queue()
         self._running = threading.Event()
         self._restore = contextlib.ExitStack()
@@ -98,6 +102,8 @@ class TerminalKeys:
                 for ch in chunk.decode(errors="ignore").lower():
                     if ch in KEYS:
                         self._queue.put(KEYS[ch])
+                        if KEYS[ch] == STOP and self.stop is not None:
+                            self.stop.set()
 
     def poll(self) -> frozenset[str]:
         out = set()

@@ -79,6 +79,9 @@ class ObservationSpec:
         """The observation if it is well formed; otherwise a ``ProtocolError`` naming every bad field."""
         if not isinstance(obs, Mapping):
             raise ProtocolError(f"an observation must be a map, got {type(obs).__name__}")
+        obs = dict(obs)
+        if C.TASK not in obs and isinstance(obs.get("prompt"), str):
+            obs[C.TASK] = obs["prompt"]  # openpi clients name the instruction "prompt"
         problems: list[str] = []
         for cam in self.cameras:
             key = f"{C.IMAGE_PREFIX}{cam}"
@@ -102,4 +105,4 @@ class ObservationSpec:
             problems.append(f"{C.TASK}: missing or not a string")
         if problems:
             raise ProtocolError("bad observation: " + "; ".join(problems))
-        return dict(obs)
+        return obs
