@@ -1,5 +1,6 @@
 """Training loop: resume equals an uninterrupted run weight for weight; killed saves are never loaded."""
 
+import importlib.util
 import json
 
 import numpy as np
@@ -100,6 +101,12 @@ def test_resume_with_other_config_is_refused(tmp_path):
     train(_cfg("steps=1"), tmp_path / "r", _data(), progress=False)
     with pytest.raises(ConfigError, match=r"optim\.lr"):
         train(_cfg("steps=2", "optim.lr=3e-4"), tmp_path / "r", _data(), progress=False)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("wandb") is not None, reason="wandb is installed")
+def test_wandb_without_the_package_is_a_clear_error(tmp_path):
+    with pytest.raises(ConfigError, match=r"traj2action\[wandb\]"):
+        train(_cfg("steps=1", "log_with=tensorboard,wandb"), tmp_path / "r", _data(), progress=False)
 
 
 def test_out_dir_that_is_not_a_run_is_refused(tmp_path):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import importlib.util
 import json
 import math
 import os
@@ -131,6 +132,8 @@ def train(
     cfg.validate()
     run_dir = Path(run_dir)
     check_resume_config(run_dir, cfg, data.summary)
+    if "wandb" in cfg.log_with and importlib.util.find_spec("wandb") is None:
+        raise ConfigError("log_with=wandb needs the wandb package: pip install 'traj2action[wandb]'")
     kwargs: dict[str, Any] = {}
     if cfg.log_with:
         kwargs.update(log_with=list(cfg.log_with), project_dir=str(run_dir / "logs"))
