@@ -35,6 +35,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     r.set_defaults(func=_reconstruct)
 
+    f = cmd.add_parser(
+        "from-sim", help="simulated human dataset -> sessions + calibration (to test reconstruct)"
+    )
+    f.add_argument("--dataset", type=Path, required=True, help="human dataset from 'traj2action sim collect'")
+    f.add_argument(
+        "--out", type=Path, required=True, help="folder for episode_NNNNNN/ sessions and calibration.json"
+    )
+    f.add_argument("--episodes", type=int, nargs="*", help="episode indices (default: all)")
+    f.add_argument("--noise-px", type=float, default=0.0, help="Gaussian noise on the projected keypoints")
+    f.add_argument("--missing", type=float, default=0.0, help="probability a view misses the hand in a frame")
+    f.add_argument("--seed", type=int, default=0)
+    f.set_defaults(func=_from_sim)
+
 
 def _reconstruct(args: argparse.Namespace) -> int:
     from dataclasses import replace
@@ -78,3 +91,22 @@ def _reconstruct(args: argparse.Namespace) -> int:
     )
     print(json.dumps(summary, indent=2))
     return 1 if summary["skipped"] else 0
+
+
+def _from_sim(args: argparse.Namespace) -> int:
+    from traj2action.calib import save_calibration
+    from traj2action.data import Dataset
+    from traj2action.hand.simdata import calibration_from_sim, sim_episode_to_session
+
+    episodes = args.episodes if args.episodes is not None else range(Dataset(args.dataset).num_episodes)
+    paths = [
+        str(
+            sim_episode_to_session(
+                args.dataset, k, args.out / f"episode_{k:06d}", args.noise_px, args.missing, args.seed + k
+            )
+        )
+        for k in episodes
+    ]
+    calib = save_calibration(args.out / "calibration.json", calibration_from_sim(args.dataset))
+    print(json.dumps({"sessions": paths, "calibration": str(calib)}, indent=2))
+    return 0
