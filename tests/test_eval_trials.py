@@ -81,11 +81,51 @@ def test_gripper_commands_go_through_hysteresis():
 def test_trial_range_and_untrained_task_are_refused():
     assert trial_indices(EvalConfig(trials=3, first_config=47)) == [47, 48, 49]
     assert trial_indices(EvalConfig(configs=(3, 9))) == [3, 9]
-    with pytest.raises(ValueError, match="in 0..49"):
+    with pytest.raises(ValueError, match=r"in 0\.\.49"):
         trial_indices(EvalConfig(configs=(50,)))
     with pytest.raises(ValueError, match="outside the 50"):
         trial_indices(EvalConfig(trials=5, first_config=48))
     with pytest.raises(ValueError, match="not on task 'srp'"):
         check_trained_for("srp", ["pick up the water bottle"], "ckpt")
     check_trained_for("srp", None, "ckpt")  # checkpoints without a data summary are not refused
-    check_trained_for("ptt", ["pick up the tomato and put it in the yellow tray"], "ckpt")  # zero-shot prompts
+    check_trained_for(
+        "ptt", ["pick up the tomato and put it in the yellow tray"], "ckpt"
+    )  # zero-shot prompts
+
+
+def test_scripted_sim_expert_success_is_reproduced_through_the_loop():
+    """The simulation's scripted operator, run as a policy through THE control loop on the fixed PWB
+    configurations, succeeds exactly where the same operator succeeds driving the env directly."""
+    from traj2action.robot.config import SimRobotConfig
+    from traj2action.robot.sim import SimRobot
+    from traj2action.sim import make_env
+    from traj2action.sim.experts import make_expert
+
+    configs, limit = (0, 1, 2), 240
+
+    def direct(k):
+        env = make_env("pwb", render=False, image_size=16)
+        env.reset(options={"config_index": k})
+        expert = make_expert(env, np.random.default_rng(k))
+        for _ in range(limit):
+            *_, info = env.step(expert.act())
+            if info["success"]:
+                return True
+        return False
+
+    robot = SimRobot(SimRobotConfig(task="pwb", image_size=16))
+    robot.connect()
+    experts = {}
+
+    def policy(obs):
+        k = robot.env.config.index
+        if k not in experts:
+            experts[k] = make_expert(robot.env, np.random.default_rng(k))
+        return {C.ACTION: experts[k].act()[None]}
+
+    cfg = EvalConfig(configs=configs, max_steps=limit, execute_steps=1, videos=0)
+    rows, _, _ = run_trials(robot, policy, "pwb", "success_rate", cfg, progress=False, policy_images=False)
+    robot.disconnect()
+    known = [direct(k) for k in configs]
+    assert any(known)
+    assert [r["success"] for r in rows] == known
