@@ -78,11 +78,11 @@ def _median_ms(xs) -> float:
 def run(args) -> dict:
     from traj2action.model import save_pretrained
     from traj2action.serve.client import PolicyClient
-    from traj2action.serve.policy import InferenceConfig, make_policy_fn
+    from traj2action.serve.policy import InferenceConfig, ModelPolicy
 
     policy = _policy(args.preset)
     cfg = policy.cfg
-    fn = make_policy_fn(policy, InferenceConfig(autocast="bf16" if args.bf16 else "none", seed=0))
+    fn = ModelPolicy(policy, InferenceConfig(autocast="bf16" if args.bf16 else "none", seed=0))
     obs = _observation(cfg)
     for _ in range(3):
         fn(obs)

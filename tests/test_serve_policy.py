@@ -41,6 +41,10 @@ def test_checkpoint_policy_fn_is_deterministic_with_a_seed(checkpoint):
     np.testing.assert_array_equal(a["action"], b["action"])
     assert meta["action_horizon"] == cfg.chunk and meta["keys"]["reply"] == ["action", "trajectory"]
     assert spec.environment_state_dim == cfg.environment_state_dim
+    other = {**obs_for(cfg), C.STATE: np.array([0.4, 0.1, 0.2, 1, 0, 0, 0, 0.0], np.float32)}
+    rows = fn.batch([obs_for(cfg), other])
+    np.testing.assert_allclose(rows[0]["action"], a["action"], atol=1e-5)
+    np.testing.assert_allclose(rows[1]["action"], fn(other)["action"], atol=1e-5)
 
 
 def test_served_checkpoint_drives_the_control_loop(checkpoint):

@@ -237,3 +237,42 @@ def test_four_concurrent_clients(port):
     for t in threads:
         t.join(30)
     assert results == [(H, 7)] * 20 and time.monotonic() - t0 < 30
+
+
+class BatchingPolicy:
+    """Slow enough that concurrent requests queue up; echoes each request's state so mix-ups show."""
+
+    def __init__(self):
+        self.batch_sizes = []
+
+    def batch(self, observations):
+        self.batch_sizes.append(len(observations))
+        time.sleep(0.05)
+        return [known_policy(o) for o in observations]
+
+    def __call__(self, obs):
+        return self.batch([obs])[0]
+
+
+def test_concurrent_requests_are_batched_and_answered_to_the_right_client():
+    policy = BatchingPolicy()
+    server = PolicyServer(policy, config=ServerConfig(host="127.0.0.1", port=0, max_batch=4))
+    errors = []
+
+    def worker(k):
+        with PolicyClient(f"127.0.0.1:{p}") as c:
+            for _ in range(4):
+                obs = make_obs()
+                obs[C.STATE] = np.full(8, k, np.float32)
+                traj = c.infer(obs)["trajectory"]
+                if not np.allclose(traj[0], [k + 0.005, k, k]):
+                    errors.append((k, traj[0]))
+
+    with BackgroundServer(server) as p:
+        threads = [threading.Thread(target=worker, args=(k,)) for k in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+    assert not errors and server.requests == 16
+    assert max(policy.batch_sizes) > 1 and server.batches < 16

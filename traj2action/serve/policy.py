@@ -60,37 +60,61 @@ def metadata(model_cfg: Any, source: str) -> dict[str, Any]:
     }
 
 
-def make_policy_fn(policy: Any, cfg: InferenceConfig | None = None):
-    """Wrap a loaded policy (``traj2action.model`` API) as a single-observation ``policy_fn``."""
-    import torch
+class ModelPolicy:
+    """A loaded policy (``traj2action.model`` API) as ``policy_fn(raw_obs)``, plus ``batch(raw_obs_list)``
+    so the server can answer concurrent requests with one forward pass."""
 
-    from traj2action.data.transforms import prepare_observation
+    def __init__(self, policy: Any, cfg: InferenceConfig | None = None):
+        import torch
 
-    cfg = cfg or InferenceConfig()
-    mcfg = policy.cfg
-    dtype = torch.bfloat16 if cfg.autocast == "bf16" else None
-    policy.eval()
+        self.policy, self.cfg = policy, cfg or InferenceConfig()
+        self.mcfg = policy.cfg
+        self.cameras = tuple(self.mcfg.cameras) if self.mcfg.use_images else ()
+        self.dtype = torch.bfloat16 if self.cfg.autocast == "bf16" else None
+        vectors = [C.STATE, C.TRAJECTORY_STATE] + (
+            [C.ENVIRONMENT_STATE] if self.mcfg.environment_state_dim else []
+        )
+        self.keys = [
+            *(f"{C.IMAGE_PREFIX}{c}" for c in self.cameras),
+            *(f"{C.IMAGE_MASK_PREFIX}{c}" for c in self.cameras),
+            *vectors,
+        ]
+        policy.eval()
 
-    def noise() -> dict[str, torch.Tensor] | None:
-        if cfg.seed is None:
+    def _noise(self, b: int):
+        import torch
+
+        if self.cfg.seed is None:
             return None
-        g = torch.Generator().manual_seed(cfg.seed)
-        shapes = {C.ACTION: mcfg.max_action_dim, C.TRAJECTORY: mcfg.max_trajectory_dim}
-        return {k: torch.randn(1, mcfg.chunk, d, generator=g).to(cfg.device) for k, d in shapes.items()}
-
-    def policy_fn(raw: dict[str, Any]) -> dict[str, np.ndarray]:
-        sample = prepare_observation(raw, mcfg.vision.image_size, mcfg.cameras)
-        batch: dict[str, Any] = {
-            k: torch.as_tensor(np.asarray(v))[None].to(cfg.device)
-            for k, v in sample.items()
-            if not isinstance(v, str)
+        g = torch.Generator().manual_seed(self.cfg.seed)
+        m = self.mcfg
+        shapes = {C.ACTION: m.max_action_dim, C.TRAJECTORY: m.max_trajectory_dim}
+        return {
+            k: torch.randn(1, m.chunk, d, generator=g).expand(b, -1, -1).to(self.cfg.device)
+            for k, d in shapes.items()
         }
-        batch[C.TASK] = [str(sample.get(C.TASK, ""))]
-        with torch.inference_mode():
-            out = policy.sample(batch, noise=noise(), num_steps=cfg.num_steps, autocast_dtype=dtype)
-        return {k: v[0].float().cpu().numpy() for k, v in out.items()}
 
-    return policy_fn
+    def batch(self, raws: list[dict[str, Any]]) -> list[dict[str, np.ndarray]]:
+        """B raw observations -> B replies, in one ``policy.sample`` call (same noise for every row)."""
+        import torch
+
+        from traj2action.data.transforms import prepare_observation
+
+        samples = [prepare_observation(r, self.mcfg.vision.image_size, self.cameras) for r in raws]
+        batch: dict[str, Any] = {
+            k: torch.as_tensor(np.stack([np.asarray(s[k]) for s in samples])).to(self.cfg.device)
+            for k in self.keys
+        }
+        batch[C.TASK] = [str(s.get(C.TASK, "")) for s in samples]
+        with torch.inference_mode():
+            out = self.policy.sample(
+                batch, noise=self._noise(len(raws)), num_steps=self.cfg.num_steps, autocast_dtype=self.dtype
+            )
+        arrays = {k: v.float().cpu().numpy() for k, v in out.items()}
+        return [{k: v[i] for k, v in arrays.items()} for i in range(len(raws))]
+
+    def __call__(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
+        return self.batch([raw])[0]
 
 
 def load_policy_fn(checkpoint: str | Path, cfg: InferenceConfig | None = None):
@@ -99,4 +123,4 @@ def load_policy_fn(checkpoint: str | Path, cfg: InferenceConfig | None = None):
 
     cfg = cfg or InferenceConfig()
     policy = load_pretrained(checkpoint, map_location=cfg.device)
-    return make_policy_fn(policy, cfg), metadata(policy.cfg, str(checkpoint)), observation_spec(policy.cfg)
+    return ModelPolicy(policy, cfg), metadata(policy.cfg, str(checkpoint)), observation_spec(policy.cfg)

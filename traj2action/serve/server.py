@@ -2,13 +2,16 @@
 
 One asyncio loop handles every connection; inference runs on one worker thread, so a slow model never
 blocks the network side and a bad client (malformed, oversized or wrongly keyed frames, disconnecting
-mid-request) gets an error reply or is dropped without touching the others.
+mid-request) gets an error reply or is dropped without touching the others. Requests that arrive while
+the model is busy are answered together in one batch when ``policy_fn`` has a ``batch(list)`` method
+(no waiting window: a lone client sees no added latency).
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import http
 import logging
 import threading
@@ -35,6 +38,7 @@ class ServerConfig:
     port: int = 8000  # 0 picks a free port
     max_message_bytes: int = 16 * 2**20  # larger requests get an error reply
     hard_limit_factor: int = 4  # frames beyond factor * max_message_bytes close the connection (1009)
+    max_batch: int = 8  # concurrent requests answered in one forward pass
 
 
 def _to_wire(out: Mapping[str, Any]) -> dict[str, Any]:
@@ -66,11 +70,38 @@ class PolicyServer:
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="infer")
         self.requests = 0
         self.errors = 0
+        self.batches = 0
+        self._queue: asyncio.Queue | None = None
 
-    def _infer(self, obs: dict[str, Any]) -> tuple[dict[str, Any], float]:
+    def _infer(self, batch: list[dict[str, Any]]) -> tuple[list[dict[str, Any] | Exception], float]:
+        """One reply (or the exception it raised) per observation, and the seconds the model took."""
         t0 = time.perf_counter()
-        out = self.policy_fn(obs)
-        return _to_wire(out), time.perf_counter() - t0
+        outs: list[dict[str, Any] | Exception] = []
+        batch_fn = getattr(self.policy_fn, "batch", None)
+        if batch_fn is not None and len(batch) > 1:
+            try:
+                outs = [_to_wire(o) for o in batch_fn(batch)]
+            except Exception:
+                log.exception("batched inference failed; retrying the requests one by one")
+        if not outs:
+            for obs in batch:
+                try:
+                    outs.append(_to_wire(self.policy_fn(obs)))
+                except Exception as e:
+                    outs.append(e)
+        return outs, time.perf_counter() - t0
+
+    async def _batcher(self, queue: asyncio.Queue) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            items = [await queue.get()]
+            while len(items) < self.cfg.max_batch and not queue.empty():
+                items.append(queue.get_nowait())
+            outs, seconds = await loop.run_in_executor(self._pool, self._infer, [obs for obs, _ in items])
+            self.batches += 1
+            for (_, future), out in zip(items, outs, strict=True):
+                if not future.done():
+                    future.set_result((out, seconds))
 
     async def _reply_error(self, ws: ws_server.ServerConnection, message: str) -> None:
         self.errors += 1
@@ -98,11 +129,12 @@ class PolicyServer:
                 except ProtocolError as e:
                     await self._reply_error(ws, str(e))
                     continue
-                try:
-                    out, infer_s = await loop.run_in_executor(self._pool, self._infer, obs)
-                except Exception as e:
-                    log.exception("policy failed")
-                    await self._reply_error(ws, f"policy failed: {type(e).__name__}: {e}")
+                future = loop.create_future()
+                await self._queue.put((obs, future))
+                out, infer_s = await future
+                if isinstance(out, Exception):
+                    log.error("policy failed: %s: %s", type(out).__name__, out)
+                    await self._reply_error(ws, f"policy failed: {type(out).__name__}: {out}")
                     continue
                 timing = {"infer_ms": infer_s * 1e3}
                 if prev_total_ms is not None:
@@ -120,15 +152,23 @@ class PolicyServer:
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         return None
 
-    def _serve(self):
-        return ws_server.serve(
-            self.handler,
-            self.cfg.host,
-            self.cfg.port,
-            compression=None,
-            max_size=self.cfg.max_message_bytes * self.cfg.hard_limit_factor,
-            process_request=self._health,
-        )
+    @contextlib.asynccontextmanager
+    async def _serve(self):
+        """The listening server with its batching task, inside the running event loop."""
+        self._queue = asyncio.Queue()
+        batcher = asyncio.create_task(self._batcher(self._queue))
+        try:
+            async with ws_server.serve(
+                self.handler,
+                self.cfg.host,
+                self.cfg.port,
+                compression=None,
+                max_size=self.cfg.max_message_bytes * self.cfg.hard_limit_factor,
+                process_request=self._health,
+            ) as server:
+                yield server
+        finally:
+            batcher.cancel()
 
     async def serve_forever(self, ready: Callable[[int], None] | None = None) -> None:
         async with self._serve() as server:
