@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -38,6 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="FitConfig overrides")
+    parser.add_argument("--sim-dataset", type=Path, help="also score a simulated human dataset (sim collect)")
+    parser.add_argument("--sim-episodes", type=int, default=8)
+    parser.add_argument(
+        "--sim-noise-px", type=float, default=0.5, help="noise on the sim's exact projections"
+    )
 
 
 def _mm(x: np.ndarray) -> dict[str, float]:
@@ -99,6 +106,40 @@ def _fit(args: argparse.Namespace) -> dict:
     }
 
 
+def _sim(args: argparse.Namespace) -> dict:
+    """Reconstruct simulated human episodes (the simulator's own hand, not MANO-shaped) against their truth."""
+    from traj2action.data import Dataset
+    from traj2action.hand.reconstruct import ReconstructConfig, reconstruct_session
+    from traj2action.hand.session import load_session
+    from traj2action.hand.simdata import calibration_from_sim, sim_episode_to_session
+
+    layer = ManoLayer(load_mano(STANDIN_PATH))
+    cams = calibration_from_sim(args.sim_dataset)
+    cfg = replace(ReconstructConfig(), fit=override(FitConfig(), args.set))
+    episodes = range(min(args.sim_episodes, Dataset(args.sim_dataset).num_episodes))
+    errors, fitted = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in episodes:
+            path = sim_episode_to_session(
+                args.sim_dataset, k, Path(tmp) / f"e{k}", args.sim_noise_px, args.missing, k
+            )
+            session = load_session(path)
+            fit = reconstruct_session(session, cams, layer, cfg)
+            truth = session.ground_truth()["endpoint"]
+            errors.append(np.linalg.norm(fit.endpoint[fit.valid] - truth[fit.valid], axis=-1))
+            fitted.append(fit.valid.mean())
+    return {
+        "dataset": str(args.sim_dataset),
+        "episodes": len(episodes),
+        "views": len(cams),
+        "image_size": list(next(iter(cams.values())).image_size),
+        "noise_px": args.sim_noise_px,
+        "missing_detections": args.missing,
+        "fitted_fraction": round(float(np.mean(fitted)), 4),
+        "endpoint_error_mm": _mm(np.concatenate(errors)),
+    }
+
+
 def _calibration() -> dict:
     k = np.array([[900.0, 0, 639.5], [0, 900.0, 359.5], [0, 0, 1]])
     pose = np.eye(4)
@@ -140,8 +181,10 @@ def _calibration() -> dict:
 
 def run(args: argparse.Namespace) -> dict:
     torch.set_num_threads(args.threads)
+    out = {"fit": _fit(args), "calibration": _calibration()}
+    if args.sim_dataset:
+        out["sim"] = _sim(args)
     return {
-        "fit": _fit(args),
-        "calibration": _calibration(),
+        **out,
         "machine": "shared 2-core CPU (other jobs running): wall-clock frames/s is noisy, see 'all' and frames_per_cpu_s",
     }
