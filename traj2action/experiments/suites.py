@@ -27,7 +27,7 @@ class SuiteScale:
     image_size: int
     overrides: tuple[str, ...] = ()
     image_preset: str = "sim"  # the image-based PWB pair kept beside the state-based suite
-    image_steps: int = 1000
+    image_steps: int = 1000  # with the preset's schedule (decay over 3,000 steps)
 
 
 SCALES = {
@@ -39,7 +39,7 @@ SCALES = {
         steps=1500,
         trials=50,
         image_size=96,
-        overrides=("save_every=500",),
+        overrides=("save_every=500", "schedule.decay_steps=1500"),
     ),
     # Smoke test of the suite definitions.
     "tiny": SuiteScale(
