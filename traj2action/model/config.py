@@ -122,7 +122,8 @@ class ModelConfig:
 MODEL_PRESETS: Registry = Registry("model")
 
 # PaliGemma 2B (SigLIP So400m/14 at 224 px + Gemma 2B) and Gemma-300M-class experts: the pi0 shapes.
-MODEL_PRESETS.register("pi0", ModelConfig(tokenizer_path="paligemma_tokenizer"))
+# tokenizer_path must be set to a local PaliGemma tokenizer directory (override tokenizer_path=DIR).
+MODEL_PRESETS.register("pi0", ModelConfig())
 
 # Trains from scratch on CPU in the simulation: 96 px images, 12 px patches (64 tokens a camera),
 # byte tokenizer. Sized from DESIGN.md section 8 and measured (docs/model.md).

@@ -1,0 +1,357 @@
+"""The policy: variants, loss masks, sampling (cache, determinism, dtype), checkpoints and bad input."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from traj2action import constants as C
+from traj2action.config import ConfigError, override
+from traj2action.model import (
+    MODEL_PRESETS,
+    VARIANTS,
+    CheckpointError,
+    InputError,
+    build_policy,
+    load_pretrained,
+    save_pretrained,
+    synthetic_batch,
+    unit_stats,
+)
+
+TINY = MODEL_PRESETS["tiny"]
+
+
+def _cfg(variant="traj2action", *extra):
+    return override(TINY, [f"variant={variant}", *extra])
+
+
+def _policy(variant="traj2action", *extra, seed=0):
+    cfg = _cfg(variant, *extra)
+    torch.manual_seed(seed)
+    return build_policy(cfg, unit_stats(cfg)), cfg
+
+
+def _noise(cfg, b, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "action": torch.randn(b, cfg.chunk, cfg.max_action_dim, generator=g),
+        "trajectory": torch.randn(b, cfg.chunk, cfg.max_trajectory_dim, generator=g),
+    }
+
+
+def _loss(policy, batch, seed=0):
+    torch.manual_seed(seed)
+    return policy.compute_loss(batch)
+
+
+def test_every_preset_validates_and_the_variants_build_what_they_need():
+    for name in ("small", "small-state", "tiny"):
+        assert MODEL_PRESETS[name].validate() is MODEL_PRESETS[name]
+    override(MODEL_PRESETS["pi0"], ["tokenizer_path=/some/dir"]).validate()
+    names = {}
+    for v in VARIANTS:
+        policy, _ = _policy(v)
+        names[v] = set(policy.state_dict())
+    assert not any("trajectory" in k for k in names["baseline"] | names["naive_cotrain"])
+    assert any(k.startswith("trajectory_expert.") for k in names["traj2action"])
+    shared = names["shared_expert"]
+    assert not any(k.startswith("trajectory_expert.") for k in shared)
+    assert any(k.startswith("trajectory_head.") for k in shared)  # own in/out projections, shared stack
+    with pytest.raises(ConfigError, match="variant"):
+        override(TINY, ["variant=pi05"])
+
+
+def test_pi0_preset_has_the_pi0_shapes():
+    cfg = MODEL_PRESETS["pi0"]
+    assert (cfg.vision.image_size, cfg.vision.patch_size, cfg.vision.width, cfg.vision.depth) == (
+        224,
+        14,
+        1152,
+        27,
+    )
+    assert (cfg.vlm.width, cfg.vlm.depth, cfg.vlm.mlp_dim, cfg.vlm.num_kv_heads) == (2048, 18, 16384, 1)
+    assert (cfg.expert.width, cfg.expert.depth, cfg.expert.mlp_dim, cfg.expert.head_dim) == (
+        1024,
+        18,
+        4096,
+        256,
+    )
+    assert cfg.vocab_size == 257152 and cfg.max_action_dim == 32 and cfg.chunk == 50
+    with pytest.raises(ConfigError, match="tokenizer_path"):
+        cfg.validate()
+
+
+def _capture_velocity_grads(policy):
+    """Keep each head's predicted velocity (B, H, D) and, after backward, its gradient."""
+    seen = {}
+
+    def hook(name):
+        def fn(_module, _inputs, out):
+            out.retain_grad()
+            seen[name] = out
+
+        return fn
+
+    policy.action_head.out_proj.register_forward_hook(hook("action"))
+    policy.trajectory_head.out_proj.register_forward_hook(hook("trajectory"))
+    return seen
+
+
+def test_loss_has_three_parts_and_only_real_steps_dims_and_rows_get_gradient():
+    policy, cfg = _policy()
+    seen = _capture_velocity_grads(policy)
+    batch = synthetic_batch(cfg, 4, human_rows=1)
+    batch[C.ACTION_IS_PAD][0, -3:] = True
+    batch[C.TRAJECTORY_IS_PAD][1, -2:] = True
+    out = _loss(policy, batch)
+    assert set(out) == {"loss", "trajectory_loss", "action_loss"}
+    assert torch.allclose(out["loss"], out["trajectory_loss"] + out["action_loss"])
+    out["loss"].backward()
+
+    g = seen["action"].grad  # (B, H, max_action_dim): velocities of the H action tokens
+    real = torch.zeros_like(g, dtype=torch.bool)
+    real[:3, :, : cfg.action_dim] = True  # robot rows, real dims ...
+    real[0, -3:] = False  # ... minus the padded steps
+    assert not g[~real].any()
+    assert (g[real] != 0).float().mean() > 0.99
+
+    g = seen["trajectory"].grad
+    real = torch.zeros_like(g, dtype=torch.bool)
+    real[:, :, : cfg.trajectory_dim] = True  # human rows count for the trajectory
+    real[1, -2:] = False
+    assert not g[~real].any()
+    assert (g[real] != 0).float().mean() > 0.99
+
+
+def test_human_rows_never_produce_action_gradients():
+    policy, cfg = _policy()
+    batch = synthetic_batch(cfg, 3, human_rows=3)
+    out = _loss(policy, batch)
+    assert out["action_loss"] == 0 and out["trajectory_loss"] > 0
+    out["loss"].backward()
+    for name, p in policy.named_parameters():
+        if name.startswith(("action_expert.", "action_head.")):
+            assert p.grad is None or not p.grad.any(), name
+    assert policy.trajectory_head.in_proj.weight.grad.abs().sum() > 0
+
+
+def test_naive_cotrain_labels_human_rows_with_trajectory_deltas():
+    policy, cfg = _policy("naive_cotrain")
+    batch = synthetic_batch(cfg, 2, human_rows=1)
+    has_action = batch[C.HAS_ACTION]
+    act, valid = policy._action_target(batch, has_action, 2, torch.device("cpu"))
+    traj, start = batch[C.TRAJECTORY][1], batch[C.TRAJECTORY_STATE][1]
+    want = torch.diff(torch.cat([start[None], traj]), dim=0)
+    assert torch.allclose(act[1, :, :3], want, atol=1e-6)  # unit stats: normalised == raw
+    assert not valid[1, :, 3:].any() and valid[1, :, :3].all()
+    assert (
+        torch.allclose(act[0, :, : cfg.action_dim], batch[C.ACTION][0])
+        and valid[0, :, : cfg.action_dim].all()
+    )
+    assert not valid[..., cfg.action_dim :].any()
+    out = _loss(policy, batch)
+    assert out["trajectory_loss"] == 0 and out["action_loss"] > 0
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_cached_sampling_equals_uncached_and_noise_makes_it_deterministic(variant):
+    policy, cfg = _policy(variant)
+    policy.eval()
+    obs = synthetic_batch(cfg, 2)
+    a = policy.sample(obs, noise=_noise(cfg, 2))
+    b = policy.sample(obs, noise=_noise(cfg, 2), use_cache=False)
+    c = policy.sample(obs, noise=_noise(cfg, 2))
+    assert set(a) == ({"action", "trajectory"} if cfg.has_trajectory_expert else {"action"})
+    assert a["action"].shape == (2, cfg.chunk, cfg.action_dim)
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-5), k
+        assert torch.equal(a[k], c[k])
+    if "trajectory" in a:
+        assert a["trajectory"].shape == (2, cfg.chunk, cfg.trajectory_dim)
+    d = policy.sample(obs, noise=_noise(cfg, 2, seed=1))
+    assert not torch.allclose(d["action"], a["action"])
+
+
+def test_sample_unnormalises_with_the_stats():
+    cfg = _cfg()
+    stats = unit_stats(cfg)
+    torch.manual_seed(0)
+    plain = build_policy(cfg, stats).eval()
+    shifted_stats = json.loads(json.dumps(stats))
+    shifted_stats[C.ACTION] = {"mean": [10.0] * 7, "std": [2.0] * 7}
+    shifted_stats[C.TRAJECTORY] = {"mean": [1.0, 2.0, 3.0], "std": [0.5] * 3}
+    shifted = build_policy(cfg, shifted_stats).eval()
+    shifted.load_state_dict(plain.state_dict())
+    obs = synthetic_batch(cfg, 1)
+    a, b = plain.sample(obs, noise=_noise(cfg, 1)), shifted.sample(obs, noise=_noise(cfg, 1))
+    assert torch.allclose(b["action"], a["action"] * 2.0 + 10.0, atol=1e-5)
+    assert torch.allclose(b["trajectory"], a["trajectory"] * 0.5 + torch.tensor([1.0, 2.0, 3.0]), atol=1e-5)
+
+
+def test_bf16_autocast_sampling_and_training_run_and_stay_close():
+    policy, cfg = _policy()
+    obs = synthetic_batch(cfg, 2)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss = _loss(policy, obs)["loss"]
+    loss.backward()
+    assert torch.isfinite(loss)
+    policy.eval()
+    f32 = policy.sample(obs, noise=_noise(cfg, 2))
+    bf16 = policy.sample(obs, noise=_noise(cfg, 2), autocast_dtype=torch.bfloat16)
+    assert bf16["action"].dtype == torch.float32
+    assert (bf16["action"] - f32["action"]).abs().max() < 0.1
+
+
+def test_freeze_vision_by_config():
+    frozen, cfg = _policy("traj2action", "freeze_vision=true")
+    assert not any(p.requires_grad for p in frozen.vision.parameters())
+    _loss(frozen, synthetic_batch(cfg, 2))["loss"].backward()
+    assert all(p.grad is None for p in frozen.vision.parameters())
+    assert frozen.projector.weight.grad is not None
+    trained, cfg = _policy()
+    _loss(trained, synthetic_batch(cfg, 2))["loss"].backward()
+    assert trained.vision.patch_embedding.weight.grad.abs().sum() > 0
+
+
+def test_environment_state_prefix_without_images():
+    policy, cfg = _policy("traj2action", "use_images=false")
+    assert not hasattr(policy, "vision")
+    policy.eval()
+    obs = synthetic_batch(cfg, 2)
+    assert not any(k.startswith(C.IMAGE_PREFIX) for k in obs)
+    a = policy.sample(obs, noise=_noise(cfg, 2))
+    moved = dict(obs, **{C.ENVIRONMENT_STATE: obs[C.ENVIRONMENT_STATE] + 1.0})
+    assert not torch.allclose(policy.sample(moved, noise=_noise(cfg, 2))["action"], a["action"])
+    with pytest.raises(ConfigError, match="environment_state_dim"):
+        _cfg("traj2action", "use_images=false", "environment_state_dim=0").validate()
+
+
+def test_a_missing_camera_is_an_all_minus_one_masked_image():
+    policy, cfg = _policy()
+    policy.eval()
+    obs = synthetic_batch(cfg, 2)
+    absent = {k: v for k, v in obs.items() if not k.endswith(".ego")}
+    masked = dict(obs)
+    masked[C.IMAGE_PREFIX + "ego"] = torch.full_like(obs[C.IMAGE_PREFIX + "ego"], -1.0)
+    masked[C.IMAGE_MASK_PREFIX + "ego"] = torch.zeros(2, dtype=torch.bool)
+    a = policy.sample(absent, noise=_noise(cfg, 2))
+    b = policy.sample(masked, noise=_noise(cfg, 2))
+    assert torch.allclose(a["action"], b["action"], atol=1e-6)
+    # A masked camera is ignored whatever its pixels are.
+    masked[C.IMAGE_PREFIX + "ego"] = torch.rand_like(obs[C.IMAGE_PREFIX + "ego"])
+    assert torch.allclose(policy.sample(masked, noise=_noise(cfg, 2))["action"], b["action"], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        (C.STATE, torch.zeros(2, 7), "observation.state.*shape"),
+        (C.IMAGE_PREFIX + "left", torch.zeros(2, 3, 16, 16), "observation.images.left.*shape"),
+        (C.IMAGE_PREFIX + "left", torch.zeros(2, 3, 32, 32, dtype=torch.uint8), "uint8"),
+        (C.STATE, torch.full((2, 8), float("nan")), "observation.state.*NaN"),
+        (C.TRAJECTORY_STATE, torch.zeros(2, 2), "trajectory_state.*shape"),
+        (C.TASK, ["only one"], "task"),
+    ],
+)
+def test_bad_observations_fail_naming_the_key(key, value, message):
+    policy, cfg = _policy()
+    obs = synthetic_batch(cfg, 2)
+    obs[key] = value
+    with pytest.raises(InputError, match=message):
+        policy.sample(obs)
+
+
+def test_bad_noise_and_stats_fail_clearly():
+    policy, cfg = _policy()
+    obs = synthetic_batch(cfg, 2)
+    with pytest.raises(InputError, match=r"noise\['action'\]"):
+        policy.sample(obs, noise={"action": torch.zeros(2, 3, 3), "trajectory": _noise(cfg, 2)["trajectory"]})
+    with pytest.raises(InputError, match="noise has no 'trajectory'"):
+        policy.sample(obs, noise={"action": _noise(cfg, 2)["action"]})
+    stats = unit_stats(cfg)
+    del stats[C.TRAJECTORY]
+    with pytest.raises(InputError, match="trajectory"):
+        build_policy(cfg, stats)
+    stats = unit_stats(cfg)
+    stats[C.ACTION]["std"] = [1.0] * 6
+    with pytest.raises(InputError, match=r"stats\['action'\]\['std'\] has 6 values"):
+        build_policy(cfg, stats)
+
+
+def test_checkpoint_round_trip_is_self_contained(tmp_path):
+    policy, cfg = _policy()
+    policy.eval()
+    obs = synthetic_batch(cfg, 2)
+    want = policy.sample(obs, noise=_noise(cfg, 2))
+    save_pretrained(policy, tmp_path / "ckpt")
+    assert {p.name for p in (tmp_path / "ckpt").iterdir()} == {
+        "model.safetensors",
+        "config.json",
+        "stats.json",
+        "tokenizer",
+    }
+    loaded = load_pretrained(tmp_path / "ckpt", expected=cfg).eval()
+    got = loaded.sample(obs, noise=_noise(cfg, 2))
+    for k in want:
+        assert torch.equal(got[k], want[k])
+    assert loaded.stats == policy.stats
+
+
+def test_checkpoint_mismatches_fail_naming_them(tmp_path):
+    policy, _ = _policy()
+    save_pretrained(policy, tmp_path)
+    with pytest.raises(CheckpointError, match="variant: 'baseline' != 'traj2action'"):
+        load_pretrained(tmp_path, expected=_cfg("baseline"))
+    with pytest.raises(CheckpointError, match=r"vlm\.width"):
+        load_pretrained(tmp_path, expected=MODEL_PRESETS["small"])
+
+    meta = json.loads((tmp_path / "config.json").read_text())
+    meta["model"]["variant"] = "baseline"  # weights of one variant under another's config
+    (tmp_path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="unexpected keys: trajectory_"):
+        load_pretrained(tmp_path)
+
+    save_pretrained(policy, tmp_path)
+    data = (tmp_path / "model.safetensors").read_bytes()
+    (tmp_path / "model.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match=r"model\.safetensors"):
+        load_pretrained(tmp_path)
+    (tmp_path / "config.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match=r"config\.json"):
+        load_pretrained(tmp_path)
+    with pytest.raises(CheckpointError, match="not a traj2action checkpoint"):
+        load_pretrained(tmp_path / "nowhere")
+
+
+def test_overfitting_a_handful_of_samples_drives_both_losses_near_zero():
+    """Four samples (one human), 800 AdamW steps on one thread (~10 s): both losses fall below a fifth of
+    their start, and sampling reproduces the memorised chunks (data variance is 1)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny matrices: one thread is faster and immune to a busy machine
+    try:
+        policy, cfg = _policy("traj2action", "traj_to_action_mask_prob=0")
+        batch = synthetic_batch(cfg, 4, human_rows=1)
+        opt = torch.optim.AdamW(policy.parameters(), lr=3e-3, weight_decay=0.0)
+
+        def mean_losses(seed):
+            runs = [_loss(policy, batch, seed=seed + i) for i in range(8)]
+            return {k: float(torch.stack([r[k] for r in runs]).mean()) for k in runs[0]}
+
+        first = mean_losses(10_000)
+        for step in range(800):
+            opt.zero_grad()
+            _loss(policy, batch, seed=step)["loss"].backward()
+            opt.step()
+        last = mean_losses(10_000)
+        assert last["trajectory_loss"] < 0.2 * first["trajectory_loss"]
+        assert last["action_loss"] < 0.2 * first["action_loss"]
+        policy.eval()
+        torch.manual_seed(0)
+        out = policy.sample(batch)
+        assert (out["action"][:3] - batch[C.ACTION][:3]).pow(2).mean() < 0.2
+        assert (out["trajectory"] - batch[C.TRAJECTORY]).pow(2).mean() < 0.2
+    finally:
+        torch.set_num_threads(threads)
