@@ -74,15 +74,14 @@ class _ManoUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
         if module == "chumpy" or module.startswith("chumpy."):
             return type(name, (_ChumpyShim,), {})
+        # Python 2 pickles name these modules as they were then.
+        module = {"copy_reg": "copyreg", "__builtin__": "builtins"}.get(module, module)
         if module.startswith("numpy.core"):
             module = "numpy._core" + module[len("numpy.core") :]
-        if module.split(".")[0] in ("numpy", "scipy", "copyreg", "copy_reg", "_codecs") or (
-            module in ("builtins", "__builtin__") and name in _ALLOWED_BUILTINS
+        root = module.split(".")[0]
+        if root in ("numpy", "scipy", "copyreg", "_codecs") or (
+            module == "builtins" and name in _ALLOWED_BUILTINS
         ):
-            if module == "copy_reg":
-                module = "copyreg"
-            if module == "__builtin__":
-                module = "builtins"
             return super().find_class(module, name)
         raise pickle.UnpicklingError(f"refusing to load {module}.{name} from a MANO pickle")
 
@@ -244,7 +243,10 @@ class ManoLayer(nn.Module):
         # posedirs rows belong to joints 1..15 (9 each); reorder the row blocks to the depth order.
         rows = np.concatenate([9 * (j - 1) + np.arange(9) for j in order[1:]])
         tips = list(TIP_VERTEX_IDS)
-        t = lambda a: torch.as_tensor(np.asarray(a), dtype=dtype)  # noqa: E731
+
+        def t(a: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(a), dtype=dtype)
+
         posedirs = model.posedirs.reshape(-1, model.posedirs.shape[2]).T  # (135, V*3)
         self.register_buffer("v_template", t(model.v_template))  # (V, 3)
         self.register_buffer("shapedirs", t(model.shapedirs))  # (V, 3, S)

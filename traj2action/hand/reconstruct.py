@@ -43,15 +43,17 @@ def hand_features(image_size: tuple[int, int], with_ego: bool) -> dict[str, Any]
     """The human dataset schema written by reconstruction."""
     from traj2action.data import human_features
 
-    f32 = lambda *shape: {"dtype": "float32", "shape": list(shape), "names": None}  # noqa: E731
+    def feature(dtype: str, *shape: int) -> dict[str, Any]:
+        return {"dtype": dtype, "shape": list(shape), "names": None}
+
     extra = {
-        C.HAND_KEYPOINTS_3D: f32(NUM_KEYPOINTS, 3),
-        MANO_POSE: f32(48),
-        MANO_TRANSL: f32(3),
-        REPROJECTION_ERROR: f32(1),
-        NUM_VIEWS: {"dtype": "int64", "shape": [1], "names": None},
-        VALID: {"dtype": "bool", "shape": [1], "names": None},
-        INTERPOLATED: {"dtype": "bool", "shape": [1], "names": None},
+        C.HAND_KEYPOINTS_3D: feature("float32", NUM_KEYPOINTS, 3),
+        MANO_POSE: feature("float32", 48),
+        MANO_TRANSL: feature("float32", 3),
+        REPROJECTION_ERROR: feature("float32", 1),
+        NUM_VIEWS: feature("int64", 1),
+        VALID: feature("bool", 1),
+        INTERPOLATED: feature("bool", 1),
     }
     cams = C.CAMERAS if with_ego else ("left",)
     return human_features(image_size, cams, extra=extra)

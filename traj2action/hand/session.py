@@ -131,12 +131,13 @@ def _frame_files(folder: Path) -> list[Path]:
 
 
 def _count_video_frames(path: Path) -> int:
+    """Frames in an mp4: the container's count when it has one, else the non-empty packets."""
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
             if stream.frames:
                 return int(stream.frames)
-            return sum(1 for _ in container.demux(stream) if _.size)
+            return sum(1 for packet in container.demux(stream) if packet.size)
     except (av.error.FFmpegError, IndexError) as e:
         raise SessionError(path, f"cannot read video: {e}") from e
 
