@@ -94,15 +94,15 @@ class SimEnv(gym.Env):
         self.action_space = gym.spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float64)
 
     # -- construction helpers ------------------------------------------------------------------------
-    def _geom_owners(self) -> dict[int, str]:
-        """geom id -> name of the task body, or "finger" for the Panda's finger pads."""
-        owners = {}
-        for name, bid in self._body_id.items():
-            for g in np.flatnonzero(self.model.geom_bodyid == bid):
-                owners[int(g)] = name
+    def _geom_owners(self) -> tuple[list[str], np.ndarray]:
+        """Owner names (task bodies, then "finger" for the Panda's fingers) and geom id -> owner index (-1)."""
+        names = [*self._body_id, "finger"]
+        owner = np.full(self.model.ngeom, -1, dtype=np.int64)
+        for i, bid in enumerate(self._body_id.values()):
+            owner[self.model.geom_bodyid == bid] = i
         if self.embodiment == "robot":
-            owners.update(dict.fromkeys(self.agent.finger_geoms, "finger"))
-        return owners
+            owner[list(self.agent.finger_geoms)] = len(names) - 1
+        return names, owner
 
     def _space(self) -> dict:
         s = self.image_size
@@ -321,17 +321,19 @@ class SimEnv(gym.Env):
 
     def _collect_contacts(self) -> None:
         """Accumulate the task-body contact pairs of this substep (and finger counts per body)."""
-        owners = self._geom_owner
-        fingers = {}
-        for c in self.data.contact[: self.data.ncon]:
-            a, b = owners.get(int(c.geom1)), owners.get(int(c.geom2))
-            if a is None or b is None or a == b:
-                continue
-            self._contacts.add(frozenset((a, b)))
-            if "finger" in (a, b):
-                obj = b if a == "finger" else a
-                body = int(self.model.geom_bodyid[c.geom1 if a == "finger" else c.geom2])
-                fingers.setdefault(obj, set()).add(body)
+        geoms = self.data.contact.geom  # (ncon, 2)
+        if len(geoms) == 0:
+            return
+        names, owner = self._geom_owner
+        own = owner[geoms]
+        keep = (own >= 0).all(axis=1) & (own[:, 0] != own[:, 1])
+        finger = len(names) - 1
+        fingers: dict[str, set[int]] = {}
+        for (a, b), (ga, gb) in zip(own[keep], geoms[keep], strict=True):
+            self._contacts.add(frozenset((names[a], names[b])))
+            if finger in (a, b):
+                obj, g = (names[b], ga) if a == finger else (names[a], gb)
+                fingers.setdefault(obj, set()).add(int(self.model.geom_bodyid[g]))
         for obj, bodies in fingers.items():
             self._finger_contacts[obj] = max(self._finger_contacts.get(obj, 0), len(bodies))
 

@@ -60,6 +60,7 @@ BULGE = {
 }
 OPEN_TIPS = {"index": np.array([0.002, -0.006, 0.04]), "thumb": np.array([-0.002, 0.006, -0.04])}
 PINCH_TIPS = {"index": np.array([0.0, -0.003, 0.007]), "thumb": np.array([0.0, 0.003, -0.007])}
+BONE_A, BONE_B = (np.array(ends) for ends in zip(*BONES, strict=True))
 JOINT_FRACTIONS = (0.0, 0.45, 0.75, 1.0)
 BONE_RADIUS = 0.0085
 EGO_POS = np.array([-0.08, 0.0, 0.115])  # back of the hand, behind the knuckles
@@ -114,19 +115,18 @@ def hand_xml() -> str:
 """
 
 
-def _segment_pose(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Centre, wxyz quaternion with z along a->b, and half length of a capsule from a to b."""
+def _bone_poses(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Capsule centres (B, 3), wxyz quaternions turning z onto each bone (B, 4), half lengths (B,)."""
+    a, b = kp[BONE_A], kp[BONE_B]
     d = b - a
-    length = float(np.linalg.norm(d))
-    z = d / max(length, 1e-9)
-    axis = np.cross([0.0, 0.0, 1.0], z)
-    s = float(np.linalg.norm(axis))
-    if s < 1e-9:
-        rot = np.eye(3) if z[2] > 0 else np.diag([1.0, -1.0, -1.0])
-    else:
-        rot = axis_angle_to_matrix(axis / s * np.arctan2(s, z[2]))
-    q = matrix_to_quat(rot)
-    return 0.5 * (a + b), np.array([q[3], q[0], q[1], q[2]]), 0.5 * length
+    length = np.linalg.norm(d, axis=-1)
+    z = d / np.maximum(length, 1e-9)[:, None]
+    # Shortest arc from (0, 0, 1) to z: axis z_hat x z, w = 1 + z_z; antiparallel bones turn about x.
+    quat = np.stack([1.0 + z[:, 2], -z[:, 1], z[:, 0], np.zeros(len(z))], axis=-1)
+    flipped = quat[:, 0] < 1e-9
+    quat[flipped] = (0.0, 1.0, 0.0, 0.0)
+    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    return 0.5 * (a + b), quat, 0.5 * length
 
 
 class Hand:
@@ -163,12 +163,10 @@ class Hand:
     def sync(self, bones: bool = True) -> None:
         """Move the mocap bodies (and an attached object) to the current hand pose."""
         if bones:
-            kp = self.keypoints()
-            for i, (a, b) in enumerate(BONES):
-                centre, quat_wxyz, half = _segment_pose(kp[a], kp[b])
-                self.data.mocap_pos[self.bone_mocap[i]] = centre
-                self.data.mocap_quat[self.bone_mocap[i]] = quat_wxyz
-                self.model.geom_size[self.bone_geom[i], 1] = max(half - BONE_RADIUS * 0.5, 1e-4)
+            centre, quat_wxyz, half = _bone_poses(self.keypoints())
+            self.data.mocap_pos[self.bone_mocap] = centre
+            self.data.mocap_quat[self.bone_mocap] = quat_wxyz
+            self.model.geom_size[self.bone_geom, 1] = np.maximum(half - BONE_RADIUS * 0.5, 1e-4)
         x, y, z, w = self.quat
         self.data.mocap_pos[self.frame_mocap] = self.pos
         self.data.mocap_quat[self.frame_mocap] = (w, x, y, z)

@@ -1,5 +1,8 @@
 """MJCF assembly: table, lights, the five cameras, the Panda or the kinematic hand, and a task's objects.
 
+The table top collides as a plane (box-plane contacts are far cheaper than box-box ones, which matters for
+the ring segments); a box below it only gives the table its looks.
+
 Scenes are built as XML text so a task only writes its own objects; the Panda ships as a standalone
 model in ``assets/panda.xml`` whose sections are merged in here.
 """
@@ -31,7 +34,7 @@ class StaticCamera:
 
 
 CAMERA_RIG = (
-    StaticCamera("left", (0.55, 0.72, 0.5), (0.5, 0.0, 0.05)),
+    StaticCamera("left", (0.45, 0.68, 0.62), (0.5, 0.0, 0.12)),
     StaticCamera("top", (0.5, 0.0, 1.15), (0.5, 0.0, 0.0), up=(1.0, 0.0, 0.0)),
     StaticCamera("side_left", (1.15, 0.45, 0.55), (0.5, 0.0, 0.05)),
     StaticCamera("side_right", (1.15, -0.45, 0.55), (0.5, 0.0, 0.05)),
@@ -76,8 +79,10 @@ def base_xml(objects_xml: str, *, timestep: float) -> str:
   <worldbody>
     <light name="key" pos="0.6 0.3 2.0" dir="0 0 -1" diffuse="0.5 0.5 0.5" castshadow="false"/>
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.75" rgba="0.45 0.47 0.5 1"/>
-    <geom name="table" type="box" size="{hx} {hy} 0.02" pos="{tx} {ty} -0.02" rgba="0.62 0.5 0.38 1"
+    <geom name="table" type="plane" size="{hx} {hy} 0.01" pos="{tx} {ty} 0" rgba="0.62 0.5 0.38 1"
           friction="1 0.01 0.001"/>
+    <geom name="table_edge" type="box" size="{hx} {hy} 0.02" pos="{tx} {ty} -0.0201" rgba="0.62 0.5 0.38 1"
+          contype="0" conaffinity="0"/>
     <geom name="table_leg" type="box" size="{hx - 0.05} {hy - 0.05} 0.36" pos="{tx} {ty} -0.4"
           rgba="0.45 0.36 0.28 1" contype="0" conaffinity="0"/>
     {cams}

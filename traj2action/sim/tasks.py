@@ -183,8 +183,7 @@ class PickWaterBottle(Task):
 # -- PTT -------------------------------------------------------------------------------------------------
 TRAY_HALF = (0.075, 0.065)  # inner half extents of a tray, m
 TRAY_RGBA = {"yellow": (0.95, 0.8, 0.1, 1), "blue": (0.15, 0.35, 0.85, 1)}
-DISTRACTOR_PARK = (-0.6, 0.9)
-FLOOR_Z = -0.75  # where the distractor waits (on the floor, out of view) when unused
+DISTRACTOR_PARK = (-0.6, 0.9)  # where the distractor waits when unused: behind the robot, out of every view
 
 
 def _tray_xml(color: str) -> str:
@@ -226,11 +225,6 @@ class PickTomatoTray(Task):
             '<geom type="sphere" size="0.03" density="600" rgba="0.45 0.8 0.2 1" friction="1 0.01 0.001"/>',
         )
         return tomato + apple + _tray_xml("yellow") + _tray_xml("blue")
-
-    def spawn_z(self, name, x, y):
-        if (x, y) == DISTRACTOR_PARK:
-            return FLOOR_Z + self.free_bodies[name]
-        return super().spawn_z(name, x, y)
 
     def _triplet(self, rng, distractor: bool):
         yellow, blue = _scatter(rng, 2, ((0.42, 0.64), (-0.28, 0.28)), 0.24)
@@ -288,22 +282,24 @@ class PickTomatoTray(Task):
 
 
 # -- SRP -------------------------------------------------------------------------------------------------
-RING_RADIUS = 0.04  # centre line of the ring wall
-RING_SEGMENTS = 16
+RING_RADIUS = 0.04  # to the corners of the octagon through the capsule axes
+RING_SEGMENTS = 8
+RING_TUBE = 0.009  # capsule radius: the ring is 18 mm tall
 PILLAR_TOP = 0.14
 
 
 def _ring_xml(name: str, rgba) -> str:
-    geoms = []
-    for k in range(RING_SEGMENTS):
-        a = 2 * np.pi * k / RING_SEGMENTS
-        q = (np.cos(a / 2), 0, 0, np.sin(a / 2))
-        geoms.append(
-            f'<geom type="box" size="0.007 0.0095 0.01" pos="{RING_RADIUS * np.cos(a):.5f} '
-            f'{RING_RADIUS * np.sin(a):.5f} 0.01" quat="{_c(np.round(q, 6))}" rgba="{_c(rgba)}" density="500"'
-            ' friction="1.2 0.01 0.001"/>'
-        )
-    return _free_body(name, "".join(geoms))
+    """An octagonal ring of capsules: few, cheap contacts (a ring of boxes costs ~4 per segment)."""
+    corners = [
+        (RING_RADIUS * np.cos(a), RING_RADIUS * np.sin(a))
+        for a in 2 * np.pi * (np.arange(RING_SEGMENTS) + 0.5) / RING_SEGMENTS
+    ]
+    geoms = "".join(
+        f'<geom type="capsule" size="{RING_TUBE}" fromto="{x0:.5f} {y0:.5f} {RING_TUBE} {x1:.5f} {y1:.5f} {RING_TUBE}"'
+        f' rgba="{_c(rgba)}" density="500" friction="1.2 0.01 0.001"/>'
+        for (x0, y0), (x1, y1) in zip(corners, corners[1:] + corners[:1], strict=True)
+    )
+    return _free_body(name, geoms)
 
 
 class StackRingsPillar(Task):
