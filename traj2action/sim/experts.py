@@ -87,17 +87,30 @@ class ScriptedExpert:
         p, env = self.p, self.env
         obj = pick.obj
         offset = np.asarray(pick.grasp_offset)
-        grasp = lambda: env.body_pos(obj) + offset  # noqa: E731 - read live, the object may move
+
+        # Goals are read live: objects move while the demonstrator works.
+        def grasp() -> np.ndarray:
+            return env.body_pos(obj) + offset
+
+        def hover() -> np.ndarray:
+            return grasp() + _up(p.hover)
+
+        def lift() -> np.ndarray:
+            return env.body_pos(obj) * [1, 1, 0] + _up(offset[2] + LIFT_HEIGHT)
+
+        def release() -> np.ndarray:
+            return env.body_pos(pick.target) + _up(pick.place_dz)
+
+        def above() -> np.ndarray:
+            return release() + _up(p.clearance)
+
         phases = [
-            _Goal("approach", -1.0, point=lambda: grasp() + _up(p.hover), via=True),
+            _Goal("approach", -1.0, point=hover, via=True),
             _Goal("move", -1.0, point=grasp),
             _Goal("wait", 1.0, seconds=p.grip_wait),
         ]
         if pick.target is None:
-            lift = lambda: env.body_pos(obj) * [1, 1, 0] + _up(offset[2] + LIFT_HEIGHT)  # noqa: E731
             return [*phases, _Goal("move", 1.0, point=lift), _Goal("wait", 1.0, seconds=0.5)]
-        release = lambda: env.body_pos(pick.target) + _up(pick.place_dz)  # noqa: E731
-        above = lambda: release() + _up(p.clearance)  # noqa: E731
         return [
             *phases,
             _Goal("lift", 1.0, obj=obj, point=above),

@@ -144,6 +144,7 @@ class Hand:
         self.aperture = 1.0
         self.closed = False
         self.attached: tuple[int, np.ndarray, np.ndarray] | None = None  # (qpos address, rel pos, rel quat)
+        self.attached_dof = 0
 
     def set_pose(self, pos: np.ndarray, quat: np.ndarray, bones: bool = True) -> None:
         """Move the hand; ``bones=False`` skips the (collision-free) bone capsules between renders."""
@@ -184,14 +185,14 @@ class Hand:
         rel_pos = rot.T @ (obj_pos - self.pos)
         inv = np.array([-self.quat[0], -self.quat[1], -self.quat[2], self.quat[3]])
         self.attached = (qpos_adr, rel_pos, quat_multiply(inv, np.array([x, y, z, w])))
-        self._attached_dof = dof_adr
+        self.attached_dof = dof_adr
 
     def release(self) -> None:
         self.attached = None
 
     def zero_attached_velocity(self) -> None:
         if self.attached is not None:
-            self.data.qvel[self._attached_dof : self._attached_dof + 6] = 0.0
+            self.data.qvel[self.attached_dof : self.attached_dof + 6] = 0.0
 
     def command(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Target pose (pos, quat) after a (7,) action; updates the pinch state by hysteresis."""

@@ -377,8 +377,8 @@ class StackPaperCups(Task):
                 name,
                 f'<geom type="cylinder" size="0.03 {CUP_HEIGHT / 2}" pos="0 0 {CUP_HEIGHT / 2}" rgba="{_c(rgba)}"'
                 ' density="300" friction="1.2 0.01 0.001"/>'
-                f'<geom type="cylinder" size="0.0315 0.003" pos="0 0 {CUP_HEIGHT - 0.003}" rgba="0.3 0.3 0.3 1"'
-                ' contype="0" conaffinity="0" mass="0"/>',
+                f'<geom type="cylinder" size="0.025 0.0008" pos="0 0 {CUP_HEIGHT}" rgba="0.3 0.3 0.3 1"'
+                ' contype="0" conaffinity="0" mass="0"/>',  # the opening, drawn just above the top face
             )
             for name, rgba in CUPS.items()
         )
