@@ -18,11 +18,12 @@ def render_plane(
     supersample: int = 3,
 ) -> np.ndarray:
     """Grey image (H, W) of ``texture`` lying on the plane z = 0 of ``T_world_plane``; ``plane_to_px`` (3, 3)
-    maps plane (x, y, 1) to texture pixels. Background mid-grey; no lens distortion."""
+    maps plane (x, y, 1) to texture pixels. Background mid-grey. The ideal pinhole image is rendered
+    supersampled and area-averaged; lens distortion, if the camera has any, is then applied by resampling."""
     t = camera.T_camera_world @ T_world_plane
     plane_to_image = camera.K @ t[:3][:, [0, 1, 3]]
     s = float(supersample)
-    up = np.array([[s, 0, (s - 1) / 2], [0, s, (s - 1) / 2], [0, 0, 1]])  # small pixel -> big pixel
+    up = np.array([[s, 0, (s - 1) / 2], [0, s, (s - 1) / 2], [0, 0, 1]])  # pixel -> sub-pixel grid
     w, h = camera.image_size
     big = cv2.warpPerspective(
         texture,
@@ -31,7 +32,21 @@ def render_plane(
         flags=cv2.INTER_LINEAR,
         borderValue=128,
     )
-    return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+    ideal = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+    if not np.any(camera.dist):
+        return ideal
+    # Each observed (distorted) pixel shows what the ideal camera sees at its undistorted position.
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pts = np.stack([u, v], -1).reshape(-1, 1, 2)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-8)
+    src = cv2.undistortPoints(pts, camera.K, camera.dist, None, None, camera.K, criteria).reshape(h, w, 2)
+    return cv2.remap(
+        ideal,
+        src[..., 0].astype(np.float32),
+        src[..., 1].astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderValue=128,
+    )
 
 
 def render_tag_board(
