@@ -114,6 +114,8 @@ def load_pi0_weights(policy: Traj2ActionPolicy, path: str | Path) -> dict[str, l
         file_keys = {n[len(prefix) :]: n for n in names}
         if EMBED not in file_keys and IGNORED[0] in file_keys:
             file_keys[EMBED] = file_keys.pop(IGNORED[0])
+        for old in [k for k in file_keys if k.startswith("time_mlp_")]:  # older pi0 exports
+            file_keys.setdefault("action_" + old, file_keys.pop(old))
         wanted = {k: pi0_names(k) for k in own}
         used = {n for names in wanted.values() if names for n in names}
         missing = sorted(n for n in used if n not in file_keys)

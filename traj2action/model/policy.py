@@ -58,9 +58,7 @@ class Traj2ActionPolicy(nn.Module):
         if self.tokenizer.vocab_size > cfg.vocab_size:
             raise InputError(f"tokenizer has {self.tokenizer.vocab_size} ids but vocab_size={cfg.vocab_size}")
         self.stats = _check_stats(cfg, stats)
-        for key, (mean, std) in self._stat_tensors().items():
-            self.register_buffer(_buffer_name(key, "mean"), mean, persistent=False)
-            self.register_buffer(_buffer_name(key, "std"), std, persistent=False)
+        self._stat_cache: dict[tuple[str, torch.device], tuple[Tensor, Tensor]] = {}
 
         w_vlm, w_exp = cfg.vlm.width, cfg.expert.width
         if cfg.use_images:
@@ -84,19 +82,22 @@ class Traj2ActionPolicy(nn.Module):
 
     # ----- inputs -------------------------------------------------------------------------------------
 
-    def _stat_tensors(self) -> dict[str, tuple[Tensor, Tensor]]:
-        return {
-            k: (torch.tensor(v["mean"], dtype=torch.float32), torch.tensor(v["std"], dtype=torch.float32))
-            for k, v in self.stats.items()
-        }
+    def _stat(self, key: str, dev: torch.device) -> tuple[Tensor, Tensor]:
+        """Mean and std + eps as float32 on ``dev``; kept out of the module so a bf16 cast never rounds them."""
+        if (key, dev) not in self._stat_cache:
+            entry = self.stats[key]
+            mean = torch.tensor(entry["mean"], dtype=torch.float32, device=dev)
+            std = torch.tensor(entry["std"], dtype=torch.float32, device=dev) + STD_EPS
+            self._stat_cache[(key, dev)] = (mean, std)
+        return self._stat_cache[(key, dev)]
 
     def _norm(self, key: str, x: Tensor) -> Tensor:
-        mean, std = getattr(self, _buffer_name(key, "mean")), getattr(self, _buffer_name(key, "std"))
-        return (x.float() - mean) / (std + STD_EPS)
+        mean, std = self._stat(key, x.device)
+        return (x.float() - mean) / std
 
     def _unnorm(self, key: str, x: Tensor) -> Tensor:
-        mean, std = getattr(self, _buffer_name(key, "mean")), getattr(self, _buffer_name(key, "std"))
-        return x.float() * (std + STD_EPS) + mean
+        mean, std = self._stat(key, x.device)
+        return x.float() * std + mean
 
     @property
     def trajectory_stack(self) -> GemmaStack:
@@ -421,10 +422,6 @@ def _check_stats(cfg: ModelConfig, stats: Mapping) -> dict[str, dict[str, list[f
             entry[field] = values
         out[key] = entry
     return out
-
-
-def _buffer_name(key: str, field: str) -> str:
-    return f"_stat_{key.replace('.', '_')}_{field}"
 
 
 def _batch_size(obs: Mapping) -> int:
