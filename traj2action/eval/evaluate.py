@@ -162,7 +162,7 @@ def evaluate_checkpoint(
     """
     import dataclasses
 
-    from traj2action.serve.policy import InferenceConfig, make_policy_fn
+    from traj2action.serve.policy import InferenceConfig, ModelPolicy
     from traj2action.sim import get_task
     from traj2action.train import checkpoint as ck
 
@@ -179,7 +179,7 @@ def evaluate_checkpoint(
     policy = load_policy(path)
     mcfg = policy.cfg
     robot = (make_robot or make_sim_robot)(task, mcfg.vision.image_size, cfg.control_hz)
-    fn = make_policy_fn(policy, InferenceConfig())
+    fn = ModelPolicy(policy, InferenceConfig())
     metric = task_metric(task)
     t0 = time.monotonic()
     robot.connect()
