@@ -201,3 +201,15 @@ def test_baseline_loads_pi0_with_nothing_left_over(loaded):
     report = load_pi0_weights(policy, path)
     assert report["copied"] == [] and report["new"] == []
     assert not any("trajectory" in k for k in policy.state_dict())
+
+
+def test_model_prefix_and_older_time_mlp_names_are_accepted(loaded, tmp_path):
+    ref, policy, _, _ = loaded
+    state = {
+        "model." + k.replace("action_time_mlp_", "time_mlp_"): v for k, v in _pi0_file_state(ref).items()
+    }
+    save_file(state, str(tmp_path / "model.safetensors"))
+    other = build_policy(CFG, _stats(CFG))
+    load_pi0_weights(other, tmp_path)
+    for (k, a), b in zip(policy.state_dict().items(), other.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
