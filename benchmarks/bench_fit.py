@@ -146,15 +146,16 @@ def _calibration() -> dict:
     pose[:3, 3] = [0.5, 0.0, 0.0]
     board = replace(default_board(), T_world_board=pose)
     eyes = [(0.1, -0.55, 0.6), (1.1, 0.0, 0.7), (0.15, 0.55, 0.65)]
+    dists = [np.zeros(5), np.array([-0.25, 0.08, 0.001, -0.001, 0.0]), np.zeros(5)]  # cam1: a strong lens
     truth = {
         f"cam{i}": Camera(
             name=f"cam{i}",
             image_size=(1280, 720),
             K=k,
-            dist=np.zeros(5),
+            dist=d,
             T_world_camera=look_at(e, (0.5, 0, 0)),
         )
-        for i, e in enumerate(eyes)
+        for i, (e, d) in enumerate(zip(eyes, dists, strict=True))
     }
     dets = [
         detect_tags([render_tag_board(board, cam, seed=i)], board, n)

@@ -20,9 +20,8 @@ def _truth(board):
     cams = {}
     for i, eye in enumerate(EYES):
         pose = board.T_world_board @ look_at(eye, (0.03 * i, -0.02, 0.0))
-        cams[f"cam{i}"] = Camera(
-            name=f"cam{i}", image_size=(1280, 720), K=K, dist=np.zeros(5), T_world_camera=pose
-        )
+        dist = np.array([-0.25, 0.08, 0.001, -0.001, 0.0]) if i == 1 else np.zeros(5)  # one strong lens
+        cams[f"cam{i}"] = Camera(name=f"cam{i}", image_size=(1280, 720), K=K, dist=dist, T_world_camera=pose)
     return cams
 
 
