@@ -66,3 +66,6 @@ def test_frame_folder_and_bad_inputs(tmp_path):
         load_session(root)
     with pytest.raises(SessionError, match="already exists"):
         SessionWriter(root, _meta())
+    odd = SessionWriter(tmp_path / "odd", _meta())
+    with pytest.raises(ValueError, match=r"camera 'a': H\.264 needs even frame sizes, got 33x32"):
+        odd.add({c: np.zeros((32, 33, 3), np.uint8) for c in ("a", "b", "ego")}, 0.0)

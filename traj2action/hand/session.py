@@ -289,6 +289,8 @@ class SessionWriter:
         self._timestamps: dict[str, list[float]] = {n: [] for n in self.names}
 
     def _open(self, name: str, shape: tuple[int, ...]) -> None:
+        if shape[0] % 2 or shape[1] % 2:
+            raise ValueError(f"camera {name!r}: H.264 needs even frame sizes, got {shape[1]}x{shape[0]}")
         (self.root / name).mkdir(parents=True, exist_ok=True)
         container = av.open(str(self.root / name / VIDEO_FILE), "w")
         stream = container.add_stream("libx264", rate=round(self.meta.fps))
