@@ -18,11 +18,11 @@ import time
 
 def add_arguments(p) -> None:
     p.add_argument("--preset", default="small", help="model preset (default: the small simulation preset)")
-    p.add_argument("--requests", type=int, default=30, help="sequential requests for the latency figures")
+    p.add_argument("--requests", type=int, default=20, help="sequential requests for the latency figures")
     p.add_argument("--clients", type=int, default=4)
     p.add_argument("--per-client", type=int, default=10, help="requests per concurrent client")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast inference")
-    p.add_argument("--threads", type=int, default=0, help="OMP threads of the server process (0: default)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads, in-process and server (0: default)")
 
 
 def _policy(preset: str):
@@ -76,25 +76,20 @@ def _median_ms(xs) -> float:
 
 
 def run(args) -> dict:
+    import torch
+
     from traj2action.model import save_pretrained
     from traj2action.serve.client import PolicyClient
     from traj2action.serve.policy import InferenceConfig, ModelPolicy
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
     policy = _policy(args.preset)
     cfg = policy.cfg
     fn = ModelPolicy(policy, InferenceConfig(autocast="bf16" if args.bf16 else "none", seed=0))
     obs = _observation(cfg)
-    for _ in range(3):
-        fn(obs)
-    inproc = []
-    for _ in range(args.requests):
-        t0 = time.perf_counter()
-        fn(obs)
-        inproc.append(time.perf_counter() - t0)
-
     with tempfile.TemporaryDirectory() as tmp:
         save_pretrained(policy, tmp)
-        del policy, fn
         port = _free_port()
         cmd = [sys.executable, "-m", "traj2action.cli.main", "serve", "--checkpoint", tmp, "--host", "127.0.0.1",
                "--port", str(port), "--seed", "0", *(["--bf16"] if args.bf16 else [])]  # fmt: skip
@@ -102,11 +97,15 @@ def run(args) -> dict:
         proc = subprocess.Popen(cmd, env=env, stderr=subprocess.DEVNULL)
         url = f"127.0.0.1:{port}"
         try:
-            rtt, overhead, server_infer = [], [], []
+            rtt, overhead, server_infer, inproc = [], [], [], []
             with _connect(url, proc) as client:
                 for _ in range(3):
                     client.infer(obs)
-                for _ in range(args.requests):
+                    fn(obs)
+                for _ in range(args.requests):  # alternate, so both see the same load on a shared machine
+                    t0 = time.perf_counter()
+                    fn(obs)
+                    inproc.append(time.perf_counter() - t0)
                     t0 = time.perf_counter()
                     out = client.infer(obs)
                     dt = time.perf_counter() - t0
