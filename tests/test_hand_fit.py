@@ -75,3 +75,19 @@ def test_bad_shapes(layer, cams):
         MultiViewFitter(layer, cams).fit(np.zeros((4, 2, 21, 3)))
     res = MultiViewFitter(layer, cams).fit(np.zeros((4, 3, 21, 3)))  # nothing detected anywhere
     assert not res.valid.any() and np.all(res.num_views == 0)
+
+
+def test_robust_penalty_resists_a_wrong_view(layer):
+    cams = virtual_cameras(4)
+    gt = hand_motion(layer, 60, seed=5)
+    det = fake_detections(gt.keypoints_3d, cams, 2.0, 0.0, seed=6)
+    rng = np.random.default_rng(7)
+    bad = rng.random(60) < 0.3  # view 0 reports a wrong hand: shifted 60 px, fingers shuffled
+    det[bad, 0, :, :2] += 60
+    det[bad, 0, 1:, :2] = det[bad, 0, 1:, :2][:, rng.permutation(20)]
+    truth = endpoint(gt.keypoints_3d[bad])
+    plain = MultiViewFitter(layer, cams).fit(det)
+    robust = MultiViewFitter(layer, cams, FitConfig(robust_px=20.0)).fit(det)
+    err_plain = np.median(np.linalg.norm(plain.endpoint[bad] - truth, axis=-1))
+    err_robust = np.median(np.linalg.norm(robust.endpoint[bad] - truth, axis=-1))
+    assert err_plain > 0.015 and err_robust < 0.006, (err_plain, err_robust)

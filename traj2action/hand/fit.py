@@ -39,9 +39,12 @@ class FitConfig:
     min_keypoints: int = 8  # confident keypoints a view needs to count as usable
     min_views: int = 2  # usable views a frame needs to be fitted
     translation_lr_scale: float = 0.05  # translation lr (m/step) = this x the pose lr (rad/step)
-    pose_prior_weight: float = (
-        1e-3  # L2 on the finger pose (px^2 per rad^2), keeps unseen joints near the mean
-    )
+    # L2 on the finger pose (px^2 per rad^2): keeps joints no view constrains near the mean pose.
+    pose_prior_weight: float = 1e-3
+    # None: the paper's plain mean squared error. A scale c (px) switches to the Geman-McClure penalty
+    # e c^2 / (e + c^2) of each squared error e, which caps the pull of gross detector errors (a wrong hand,
+    # swapped fingers) at c^2 while staying close to the squared error for e << c^2.
+    robust_px: float | None = None
 
 
 @dataclass(frozen=True)
@@ -154,6 +157,9 @@ class MultiViewFitter:
         per-row loss: weighted mean squared reprojection error (px^2) + the pose prior."""
         kp = self.layer.keypoints_full(params[:, :48], params[:, 48:])
         err = ((self._project(kp) - uv) ** 2).sum(-1)  # (C, V, 21)
+        if self.config.robust_px is not None:
+            c2 = self.config.robust_px**2
+            err = err * c2 / (err + c2)
         data = (err * w).sum((1, 2)) / w.sum((1, 2)).clamp(min=1e-6)
         return data + self.config.pose_prior_weight * (params[:, 3:48] ** 2).sum(-1)
 
