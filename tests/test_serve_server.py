@@ -165,6 +165,15 @@ def test_policy_exception_is_an_error_reply(port):
         assert server.errors == 1
 
 
+def test_unsendable_policy_output_is_an_error_reply():
+    server = PolicyServer(lambda obs: {"action": object()}, config=ServerConfig(host="127.0.0.1", port=0))
+    with BackgroundServer(server) as p, PolicyClient(f"127.0.0.1:{p}") as client:
+        with pytest.raises(ServerError, match="cannot be sent"):
+            client.infer(make_obs())
+        with pytest.raises(ServerError, match="cannot be sent"):
+            client.infer(make_obs())
+
+
 def test_unreachable_server_is_a_clear_error():
     with pytest.raises(ConnectionError, match="cannot reach"):
         PolicyClient("127.0.0.1:1", open_timeout_s=2)

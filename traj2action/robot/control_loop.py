@@ -131,7 +131,14 @@ def _check_chunk(out: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray | None]
 class _Episode:
     """State of one run of the loop; the public entry point is :func:`run_episode`."""
 
-    def __init__(self, robot: Robot, policy_fn: PolicyFn, cfg: LoopConfig, task: str | None, stop):
+    def __init__(
+        self,
+        robot: Robot,
+        policy_fn: PolicyFn,
+        cfg: LoopConfig,
+        task: str | None,
+        stop: threading.Event | None,
+    ):
         self.robot, self.policy_fn, self.cfg, self.task = robot, policy_fn, cfg, task
         self.stop = stop or threading.Event()
         self.gripper = GripperHysteresis(closed=cfg.gripper_closed)
@@ -222,7 +229,8 @@ class _Episode:
         except Exception as e:
             raise _Stop(POLICY_ERROR, f"{type(e).__name__}: {e}") from e
 
-    def run(self) -> tuple[str, str | None]:
+    def run(self) -> None:
+        """Runs until a `_Stop` is raised (the only way out)."""
         obs = self.observe(render=True)
         self.states.append(np.asarray(obs[C.STATE], dtype=np.float64))
         self.next_tick = time.monotonic()

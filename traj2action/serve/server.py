@@ -140,7 +140,12 @@ class PolicyServer:
                 if prev_total_ms is not None:
                     timing["prev_total_ms"] = prev_total_ms
                 out["server_timing"] = timing
-                await ws.send(pack(out))
+                try:
+                    reply = pack(out)
+                except ProtocolError as e:
+                    await self._reply_error(ws, f"policy output cannot be sent: {e}")
+                    continue
+                await ws.send(reply)
                 self.requests += 1
                 prev_total_ms = (time.perf_counter() - start) * 1e3
         except websockets.ConnectionClosed:
