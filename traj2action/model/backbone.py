@@ -7,11 +7,14 @@ and the cached denoising pass (expert blocks only, attending the cached prefix).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from traj2action.model.layers import GemmaStack, rope, rope_tables
+from traj2action.model.config import GemmaConfig
+from traj2action.model.layers import GEMMA_EPS, GemmaStack, rope, rope_tables
 
 KVCache = list[tuple[Tensor, Tensor]]  # per layer: keys, values (B, kv_heads, L_prefix, head_dim), roped
 
@@ -58,3 +61,78 @@ def mot_forward(
             outs.append(x)
         xs = outs
     return [s.norm(x) for s, x in zip(stacks, xs, strict=True)], (cache if return_cache else None)
+
+
+@dataclass(frozen=True)
+class StackedExperts:
+    """The layers of k same-shaped expert stacks, stacked on a leading dim (one matmul serves all k).
+
+    Built once per ``sample`` call in the compute dtype, so each denoising step costs one kernel per
+    projection for both experts. Norm weights are stored as ``1 + w`` with shape (k, 1, 1, W).
+    """
+
+    in_norm: list[Tensor]
+    qkv: list[Tensor]  # (k, W, (H + 2 KV) D)
+    o: list[Tensor]  # (k, H D, W)
+    post_norm: list[Tensor]
+    gate_up: list[Tensor]  # (k, W, 2 M)
+    down: list[Tensor]  # (k, M, W)
+    final_norm: Tensor
+
+
+def stack_experts(stacks: list[GemmaStack], dtype: torch.dtype) -> StackedExperts:
+    def norm(ws: list[Tensor]) -> Tensor:
+        return (1.0 + torch.stack(ws).float())[:, None, None, :]
+
+    def mat(ws: list[Tensor]) -> Tensor:
+        return torch.stack([w.t() for w in ws]).to(dtype)
+
+    layers = [[s.layers[i] for s in stacks] for i in range(stacks[0].cfg.depth)]
+    return StackedExperts(
+        in_norm=[norm([x.input_layernorm.weight for x in ls]) for ls in layers],
+        qkv=[mat([x.qkv_proj.weight for x in ls]) for ls in layers],
+        o=[mat([x.o_proj.weight for x in ls]) for ls in layers],
+        post_norm=[norm([x.post_attention_layernorm.weight for x in ls]) for ls in layers],
+        gate_up=[mat([x.mlp.gate_up_proj.weight for x in ls]) for ls in layers],
+        down=[mat([x.mlp.down_proj.weight for x in ls]) for ls in layers],
+        final_norm=norm([s.norm.weight for s in stacks]),
+    )
+
+
+def _rms(x: Tensor, scale: Tensor, dtype: torch.dtype) -> Tensor:
+    return (F.rms_norm(x.float(), (x.shape[-1],), eps=GEMMA_EPS) * scale).to(dtype)
+
+
+def stacked_forward(
+    st: StackedExperts, cfg: GemmaConfig, x: Tensor, mask: Tensor, positions: Tensor, past: KVCache
+) -> Tensor:
+    """``mot_forward`` for k equally long expert blocks attending a cached prefix.
+
+    x: (k, B, L, W), the blocks in sequence order; mask: (B, k L, L_past + k L); positions: (B, k L).
+    Returns (k, B, L, W) after the final norms.
+    """
+    k, b, n, w = x.shape
+    heads = (cfg.num_heads, cfg.num_kv_heads, cfg.num_kv_heads)
+    dtype = st.qkv[0].dtype
+    cos, sin = rope_tables(positions, cfg.head_dim)
+    attn_mask = mask[:, None]
+    x = x.to(dtype)
+    for i in range(cfg.depth):
+        qkv = torch.matmul(_rms(x, st.in_norm[i], dtype).view(k, b * n, w), st.qkv[i])
+        qkv = (
+            qkv.view(k, b, n, sum(heads), cfg.head_dim)
+            .permute(1, 3, 0, 2, 4)
+            .reshape(b, sum(heads), k * n, -1)
+        )
+        q, kk, v = qkv.split(heads, dim=1)
+        q, kk = rope(q, cos, sin), rope(kk, cos, sin)
+        kk = torch.cat([past[i][0].to(dtype), kk], dim=2)
+        v = torch.cat([past[i][1].to(dtype), v], dim=2)
+        a = F.scaled_dot_product_attention(q, kk, v, attn_mask=attn_mask, enable_gqa=True)  # (B, H, kL, D)
+        a = a.view(b, cfg.num_heads, k, n, cfg.head_dim).permute(2, 0, 3, 1, 4).reshape(k, b * n, -1)
+        x = x + torch.matmul(a, st.o[i]).view(k, b, n, w)
+        gate, up = torch.matmul(_rms(x, st.post_norm[i], dtype).view(k, b * n, w), st.gate_up[i]).chunk(
+            2, dim=-1
+        )
+        x = x + torch.matmul(F.gelu(gate, approximate="tanh") * up, st.down[i]).view(k, b, n, w)
+    return _rms(x, st.final_norm, dtype)

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from traj2action import constants as C
-from traj2action.model.backbone import mot_forward
+from traj2action.model.backbone import mot_forward, stack_experts, stacked_forward
 from traj2action.model.config import ModelConfig
 from traj2action.model.layers import GemmaStack, RMSNorm, SiglipVision, sinusoidal_time_embedding
 from traj2action.model.masks import S_TRAJ, A, P, S, T, attention_mask, block_table, positions
@@ -336,20 +336,27 @@ class Traj2ActionPolicy(nn.Module):
         return out
 
     def _cached_velocity(self, observation: Mapping):
-        """Run the prefix once; return a ``velocity``-like step that attends its cached keys/values."""
+        """Run the prefix once; return a ``velocity``-like step over the expert blocks only.
+
+        The step attends the prefix's cached keys/values and runs the expert blocks (each 1 + H tokens)
+        stacked, one batched matmul per projection for both experts.
+        """
         state, traj_state = self._states(observation)
         prefix, prefix_valid = self.embed_prefix(observation)
         blocks, valid = self._layout(prefix_valid)
         mask = attention_mask(blocks, valid, self.table.to(prefix.device))
         pos, lp = positions(valid), prefix.shape[1]
         _, cache = mot_forward([self.vlm], [prefix], mask[:, :lp, :lp], pos[:, :lp], return_cache=True)
+        dev = prefix.device
+        dtype = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else prefix.dtype
+        experts = stack_experts(self._stacks()[1:], dtype)
 
         def step(
             _obs: Mapping, x_act: Tensor, x_traj: Tensor | None, t: Tensor
         ) -> tuple[Tensor, Tensor | None]:
-            suffix = self._suffix(state, traj_state, x_act, x_traj, t)
-            outs, _ = mot_forward(self._stacks()[1:], suffix, mask[:, lp:], pos[:, lp:], past=cache)
-            return self._velocities(outs)
+            suffix = torch.stack(self._suffix(state, traj_state, x_act, x_traj, t))  # (k, B, 1 + H, W)
+            out = stacked_forward(experts, self.cfg.expert, suffix, mask[:, lp:], pos[:, lp:], cache)
+            return self._velocities(list(out))
 
         return step
 
