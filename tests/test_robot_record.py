@@ -155,3 +155,10 @@ def test_human_camera_stop_keeps_earlier_sessions(tmp_path):
 def test_human_missing_camera_is_named(tmp_path):
     with pytest.raises(ValueError, match="side_right"):
         record_human({"left": FakeCamera("left")}, keys(), tmp_path, HUMAN)
+
+
+def test_human_needs_two_static_views_including_left(tmp_path):
+    cams = {n: FakeCamera(n) for n in ("front", "ego")}
+    cfg = HumanRecordConfig(task="pick", static_cameras=("front",))
+    with pytest.raises(ValueError, match="at least two static cameras"):
+        record_human(cams, keys(), tmp_path, cfg)

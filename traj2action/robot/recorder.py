@@ -280,6 +280,11 @@ def record_human(
     missing = [n for n in names if n not in cameras]
     if missing:
         raise ValueError(f"human recording needs cameras {names}; missing {missing}")
+    if len(cfg.static_cameras) < 2 or cfg.left_camera not in cfg.static_cameras:
+        raise ValueError(
+            f"human recording needs at least two static cameras including left_camera {cfg.left_camera!r}, "
+            f"got {list(cfg.static_cameras)}"
+        )
     clock = _Clock(cfg.fps, True)
     summary = RecordSummary([], 0, "stopped", None, [], [])
     writer, root, started, reset_from = None, None, 0.0, clock.now()
