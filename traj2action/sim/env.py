@@ -90,6 +90,7 @@ class SimEnv(gym.Env):
         self._renderer: mujoco.Renderer | None = None
         self._rng = np.random.default_rng()
         self.config: EpisodeConfig | None = None
+        self._eval_configs: list[EpisodeConfig] | None = None
         self.observation_space = gym.spaces.Dict(self._space())
         self.action_space = gym.spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float64)
 
@@ -160,7 +161,9 @@ class SimEnv(gym.Env):
             cfg = options["config"]
         elif options.get("config_index") is not None:
             k = int(options["config_index"])
-            configs = self.task.eval_configs()
+            if self._eval_configs is None:
+                self._eval_configs = self.task.eval_configs()
+            configs = self._eval_configs
             if not 0 <= k < len(configs):
                 raise ValueError(f"config_index must be in 0..{len(configs) - 1}, got {k}")
             cfg = configs[k]

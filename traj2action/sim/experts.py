@@ -32,7 +32,7 @@ def _up(h: float) -> np.ndarray:
 class ExpertProfile:
     """How an operator moves: speeds in m/s and rad/s, times in s, distances in m."""
 
-    max_speed: float
+    max_speed: float  # per axis
     gain: float  # 1/s, proportional velocity towards the goal
     smoothing: float  # per-step low-pass coefficient of the commanded velocity (0 = none)
     noise: float  # m/s, std of the OU operator noise (fades near the goal)
@@ -181,10 +181,8 @@ class ScriptedExpert:
 
     def _velocity(self, err: np.ndarray) -> np.ndarray:
         p = self.p
-        want = p.gain * err
-        speed = np.linalg.norm(want)
-        if speed > p.max_speed:
-            want *= p.max_speed / speed
+        # Per-axis limits, as on a SpaceMouse: a long vertical move does not starve lateral corrections.
+        want = np.clip(p.gain * err, -p.max_speed, p.max_speed)
         self.noise = 0.9 * self.noise + np.sqrt(1 - 0.81) * self.rng.normal(0.0, p.noise, 3)
         fade = min(1.0, np.linalg.norm(err) / 0.05)
         self.velocity = p.smoothing * self.velocity + (1 - p.smoothing) * (want + fade * self.noise)
