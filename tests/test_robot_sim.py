@@ -71,6 +71,8 @@ def test_record_human_in_simulation(tmp_path):
     s = load_session(tmp_path / "session_0000")
     assert s.meta.ego_camera == "ego" and len(s.meta.static_cameras) == 3
     assert s.ground_truth()["endpoint"].shape == (s.num_frames, 3)
+    kp = s.keypoints_2d()
+    assert set(kp) == set(rig.static_cameras) and kp["left"].shape == (s.num_frames, 21, 3)
     assert set(load_calibration(tmp_path / "calibration.json")) == set(rig.static_cameras)
 
 

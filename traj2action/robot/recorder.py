@@ -338,12 +338,25 @@ def _drop(writer: Any, root: Path | None) -> None:
 
 
 def record_human_sim(
-    rig: Any, out: str | Path, cfg: HumanRecordConfig, episodes: int, seed: int = 0, on_event=None
+    rig: Any,
+    out: str | Path,
+    cfg: HumanRecordConfig,
+    episodes: int,
+    seed: int = 0,
+    on_event=None,
+    detection_noise_px: float | None = 1.0,
 ):
     """Simulated human sessions: the rig's demonstrator performs each episode; successful ones are saved
-    with the simulation's camera calibration (``out/calibration.json``) and ground truth."""
+    with the simulation's camera calibration (``out/calibration.json``) and ground truth.
+
+    With ``detection_noise_px`` set, each session also carries simulated 2D detections
+    (``keypoints_2d.npz``: the true keypoints projected into every static view, with that pixel noise),
+    so ``traj2action hand reconstruct`` runs on it without MediaPipe.
+    """
     from traj2action.calib.camera import save_calibration
+    from traj2action.hand.mano import MEDIAPIPE_TO_MANO21
     from traj2action.hand.session import SessionWriter
+    from traj2action.hand.synthetic import fake_detections
 
     notify = on_event or (lambda name, info: None)
     out = Path(out)
@@ -366,8 +379,16 @@ def record_human_sim(
                 truth[k].append(gt[k])
             n += 1
         if success:
+            gt = {k: np.stack(v) for k, v in truth.items()}
+            keypoints = None
+            if detection_noise_px is not None:
+                cams = list(rig.calibration().values())
+                det = fake_detections(
+                    gt["keypoints_3d"], cams, detection_noise_px, 0.0, int(rng.integers(2**31))
+                )
+                keypoints = {c.name: det[:, v][:, list(MEDIAPIPE_TO_MANO21)] for v, c in enumerate(cams)}
             writer.meta = _meta(cfg, rig.task_text, n / cfg.fps, 0.0)
-            writer.close(ground_truth={k: np.stack(v) for k, v in truth.items()})
+            writer.close(keypoints_2d=keypoints, ground_truth=gt)
             summary.saved.append(len(summary.saved))
             summary.collect_time_s.append(n / cfg.fps)
             summary.reset_time_s.append(0.0)
