@@ -238,6 +238,14 @@ class Dataset:
             return None
         return read_json(p)
 
+    def __getstate__(self) -> dict:
+        # sent to loader workers: they reload columns lazily and start with an empty frame cache
+        state = dict(self.__dict__)
+        state["_columns"] = None
+        state["_bounds"] = None
+        state["cache"] = FrameCache(self.cache.max_bytes)
+        return state
+
     # ------------------------------------------------------------------ properties
     @property
     def num_episodes(self) -> int:

@@ -159,7 +159,7 @@ def decode_range(path: Path, from_s: float, to_s: float, fps: float, key: str | 
     try:
         with av.open(str(path)) as inp:
             st = inp.streams.video[0]
-            st.thread_type = "AUTO"
+            st.codec_context.thread_count = 1  # decoder threads do not survive fork() (loader workers)
             h, w = st.codec_context.height, st.codec_context.width
             out = np.empty((n, h, w, 3), np.uint8)
             seen = np.zeros(n, bool)

@@ -1,0 +1,343 @@
+"""Datasets not written by us: a LeRobot v3.0 dataset built by hand in LeRobot's exact layout (LeRobot
+itself cannot be installed here: it needs torchvision), the v2.1 layout, and every kind of bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from traj2action import constants as C
+from traj2action.cli.main import main
+from traj2action.data import Dataset, DatasetError, DatasetWriter
+from traj2action.data.io import numpy_to_arrow
+from traj2action.data.synthetic import write_synthetic
+from traj2action.data.video import encode_frames, video_info
+from traj2action.data.writer import tasks_table
+
+CAM = "observation.images.laptop"
+
+
+def _frames(n, size=32, base=0):
+    return np.stack([np.full((size, size, 3), (base + 9 * i) % 250, np.uint8) for i in range(n)])
+
+
+def lerobot_v3_fixture(root, lengths=(6, 4), with_action=True):
+    """What LeRobot v3.0 writes for a so100-like dataset: no embodiment key, no collection times."""
+    fps = 30
+    feats = {
+        CAM: {
+            "dtype": "video",
+            "shape": [32, 32, 3],
+            "names": ["height", "width", "channels"],
+            "info": video_info(32, 32, fps, "libsvtav1"),
+        },
+        "observation.state": {"dtype": "float32", "shape": [6], "names": [f"j{i}" for i in range(6)]},
+        C.TRAJECTORY_STATE: {"dtype": "float32", "shape": [3], "names": ["x", "y", "z"]},
+    }
+    if with_action:
+        feats["action"] = {"dtype": "float32", "shape": [6], "names": [f"j{i}" for i in range(6)]}
+    for k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        feats[k] = {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+    n = sum(lengths)
+    info = {
+        "codebase_version": "v3.0",
+        "robot_type": "so100",
+        "total_episodes": len(lengths),
+        "total_frames": n,
+        "total_tasks": 1,
+        "chunks_size": 1000,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 500,
+        "fps": fps,
+        "splits": {"train": f"0:{len(lengths)}"},
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+        "features": feats,
+    }
+    (root / "meta").mkdir(parents=True)
+    (root / "meta/info.json").write_text(json.dumps(info, indent=4))
+    pq.write_table(tasks_table(["grab the cube"]), root / "meta/tasks.parquet")
+    rng = np.random.default_rng(0)
+    cols = {
+        "observation.state": rng.normal(size=(n, 6)).astype(np.float32),
+        C.TRAJECTORY_STATE: rng.normal(size=(n, 3)).astype(np.float32),
+        "action": rng.normal(size=(n, 6)).astype(np.float32),
+        "timestamp": np.concatenate([np.arange(k) / fps for k in lengths]).astype(np.float32),
+        "frame_index": np.concatenate([np.arange(k) for k in lengths]),
+        "episode_index": np.concatenate([np.full(k, e) for e, k in enumerate(lengths)]),
+        "index": np.arange(n),
+        "task_index": np.zeros(n, np.int64),
+    }
+    table = pa.table(
+        {k: numpy_to_arrow(v, feats[k]["dtype"], feats[k]["shape"]) for k, v in cols.items() if k in feats}
+    )
+    (root / "data/chunk-000").mkdir(parents=True)
+    pq.write_table(table, root / "data/chunk-000/file-000.parquet")
+    vid = root / f"videos/{CAM}/chunk-000/file-000.mp4"
+    vid.parent.mkdir(parents=True)
+    encode_frames(vid, _frames(n), fps)  # both episodes in one file, back to back
+    starts = np.cumsum([0, *lengths])
+    eps = {
+        "episode_index": list(range(len(lengths))),
+        "tasks": [["grab the cube"]] * len(lengths),
+        "length": list(lengths),
+        "data/chunk_index": [0] * len(lengths),
+        "data/file_index": [0] * len(lengths),
+        "dataset_from_index": starts[:-1].tolist(),
+        "dataset_to_index": starts[1:].tolist(),
+        f"videos/{CAM}/chunk_index": [0] * len(lengths),
+        f"videos/{CAM}/file_index": [0] * len(lengths),
+        f"videos/{CAM}/from_timestamp": (starts[:-1] / fps).tolist(),
+        f"videos/{CAM}/to_timestamp": (starts[1:] / fps).tolist(),
+        "stats/observation.state/mean": [[0.0] * 6] * len(lengths),
+        "meta/episodes/chunk_index": [0] * len(lengths),
+        "meta/episodes/file_index": [0] * len(lengths),
+    }
+    (root / "meta/episodes/chunk-000").mkdir(parents=True)
+    pq.write_table(pa.table(eps), root / "meta/episodes/chunk-000/file-000.parquet")
+    return cols
+
+
+def test_reads_lerobot_v3_dataset(tmp_path, capsys):
+    root = tmp_path / "lerobot"
+    cols = lerobot_v3_fixture(root)
+    ds = Dataset(root)
+    assert (
+        ds.embodiment == "robot" and ds.robot_type == "so100" and ds.num_episodes == 2 and ds.num_frames == 10
+    )
+    assert ds.episodes[0]["collect_time_s"] is None and ds.episodes[1]["reset_time_s"] is None
+    np.testing.assert_array_equal(ds.episode(1)["action"], cols["action"][6:])
+    got = ds.frames(CAM, 1)
+    assert got.shape == (4, 32, 32, 3)
+    assert np.abs(got.astype(int) - _frames(10)[6:]).mean() < 6
+    assert main(["dataset", "info", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "unknown" in out and "grab the cube" in out
+    # we can append to it; LeRobot's columns stay, ours are added
+    w = DatasetWriter.open(root)
+    for _ in range(3):
+        w.add_frame(
+            {
+                CAM: _frames(1)[0],
+                "observation.state": np.zeros(6),
+                C.TRAJECTORY_STATE: np.ones(3),
+                "action": np.zeros(6),
+            }
+        )
+    w.save_episode("grab the cube", collect_time_s=5.0, reset_time_s=1.0)
+    w.close()
+    ds = Dataset(root)
+    assert (
+        ds.num_episodes == 3
+        and ds.episodes[2]["collect_time_s"] == 5.0
+        and ds.episodes[0]["collect_time_s"] is None
+    )
+    assert ds.frames(CAM, 2).shape == (3, 32, 32, 3) and ds.frames(CAM, 0).shape == (6, 32, 32, 3)
+    eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
+    assert "stats/observation.state/mean" in eps.column_names
+
+
+def test_embodiment_inferred_without_action(tmp_path):
+    root = tmp_path / "lerobot_human"
+    lerobot_v3_fixture(root, with_action=False)
+    assert Dataset(root).embodiment == "human"
+
+
+def v21_fixture(root, lengths=(5, 7)):
+    fps = 30
+    feats = {
+        CAM: {
+            "dtype": "video",
+            "shape": [32, 32, 3],
+            "names": ["height", "width", "channels"],
+            "info": video_info(32, 32, fps, "libx264"),
+        },
+        "observation.state": {"dtype": "float32", "shape": [8], "names": None},
+        C.TRAJECTORY_STATE: {"dtype": "float32", "shape": [3], "names": None},
+        "action": {"dtype": "float32", "shape": [7], "names": None},
+        "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+        "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+        "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+        "index": {"dtype": "int64", "shape": [1], "names": None},
+        "task_index": {"dtype": "int64", "shape": [1], "names": None},
+    }
+    info = {
+        "codebase_version": "v2.1",
+        "robot_type": "franka",
+        "total_episodes": len(lengths),
+        "total_frames": sum(lengths),
+        "total_tasks": 2,
+        "total_videos": len(lengths),
+        "total_chunks": 1,
+        "chunks_size": 1000,
+        "fps": fps,
+        "splits": {"train": f"0:{len(lengths)}"},
+        "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+        "features": feats,
+    }
+    (root / "meta").mkdir(parents=True)
+    (root / "meta/info.json").write_text(json.dumps(info))
+    (root / "meta/tasks.jsonl").write_text(
+        '{"task_index": 0, "task": "pour"}\n{"task_index": 1, "task": "stack"}\n'
+    )
+    (root / "meta/episodes.jsonl").write_text(
+        "".join(
+            json.dumps({"episode_index": e, "tasks": [["pour", "stack"][e % 2]], "length": n}) + "\n"
+            for e, n in enumerate(lengths)
+        )
+    )
+    (root / "meta/episodes_stats.jsonl").write_text(
+        "".join(
+            json.dumps({"episode_index": e, "stats": {"action": {"mean": [0.0] * 7}}}) + "\n"
+            for e in range(len(lengths))
+        )
+    )
+    rng = np.random.default_rng(2)
+    start = 0
+    want = []
+    for e, n in enumerate(lengths):
+        cols = {
+            "observation.state": rng.normal(size=(n, 8)).astype(np.float32),
+            C.TRAJECTORY_STATE: rng.normal(size=(n, 3)).astype(np.float32),
+            "action": rng.normal(size=(n, 7)).astype(np.float32),
+            "timestamp": (np.arange(n) / fps).astype(np.float32),
+            "frame_index": np.arange(n),
+            "episode_index": np.full(n, e),
+            "index": np.arange(start, start + n),
+            "task_index": np.full(n, e % 2),
+        }
+        p = root / f"data/chunk-000/episode_{e:06d}.parquet"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(
+            pa.table({k: numpy_to_arrow(v, feats[k]["dtype"], feats[k]["shape"]) for k, v in cols.items()}), p
+        )
+        v = root / f"videos/chunk-000/{CAM}/episode_{e:06d}.mp4"
+        v.parent.mkdir(parents=True, exist_ok=True)
+        encode_frames(v, _frames(n, base=50 * e), fps)
+        start += n
+        want.append(cols)
+    return want
+
+
+def test_reads_v21(tmp_path):
+    root = tmp_path / "v21"
+    want = v21_fixture(root)
+    ds = Dataset(root)
+    assert ds.version == "v2.1" and ds.embodiment == "robot" and ds.tasks == ["pour", "stack"]
+    assert ds.num_episodes == 2 and ds.num_frames == 12
+    np.testing.assert_array_equal(ds.episode(1)["action"], want[1]["action"])
+    assert ds.episode_task(1) == "stack"
+    f = ds.frames(CAM, 1)
+    assert f.shape == (7, 32, 32, 3) and np.abs(f.astype(int) - _frames(7, base=50)).mean() < 6
+    with pytest.raises(DatasetError, match=r"v3\.0"):
+        DatasetWriter.open(root)
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+@pytest.fixture
+def good(tmp_path):
+    return write_synthetic(tmp_path / "ds", "robot", episodes=3, length=12, image_size=32)
+
+
+def test_missing_meta_files(good):
+    (good / "meta/tasks.parquet").unlink()
+    with pytest.raises(DatasetError, match=r"meta/tasks.parquet: parquet file is missing"):
+        Dataset(good)
+    shutil.rmtree(good / "meta/episodes")
+    (good / "meta/info.json").unlink()
+    with pytest.raises(DatasetError, match=r"meta/info.json: metadata file is missing"):
+        Dataset(good)
+
+
+def test_missing_episodes_meta(good):
+    shutil.rmtree(good / "meta/episodes")
+    with pytest.raises(DatasetError, match=r"meta/episodes: episode metadata is missing"):
+        Dataset(good)
+
+
+def test_bad_info_json(good):
+    (good / "meta/info.json").write_text("{not json")
+    with pytest.raises(DatasetError, match=r"info\.json: not valid JSON"):
+        Dataset(good)
+
+
+def test_truncated_parquet(good):
+    p = good / "data/chunk-000/file-000.parquet"
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    ds = Dataset(good)  # metadata is intact
+    with pytest.raises(DatasetError, match=r"file-000.parquet: cannot read parquet"):
+        ds.episode(0)
+
+
+def test_corrupt_parquet_meta(good):
+    (good / "meta/episodes/chunk-000/file-000.parquet").write_bytes(b"garbage" * 10)
+    with pytest.raises(DatasetError, match=r"meta/episodes/chunk-000/file-000.parquet: cannot read parquet"):
+        Dataset(good)
+
+
+def test_truncated_mp4(good):
+    p = good / f"videos/{C.IMAGE_LEFT}/chunk-000/file-000.mp4"
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    ds = Dataset(good)
+    with pytest.raises(DatasetError, match=rf"file-000.mp4: field '{C.IMAGE_LEFT}'"):
+        ds.frames(C.IMAGE_LEFT, 2)
+
+
+def test_garbage_mp4(good):
+    p = good / f"videos/{C.IMAGE_EGO}/chunk-000/file-000.mp4"
+    p.write_bytes(b"\x00" * 1000)
+    with pytest.raises(DatasetError, match=rf"file-000.mp4: field '{C.IMAGE_EGO}'"):
+        Dataset(good).frames(C.IMAGE_EGO, 0)
+
+
+def test_wrong_feature_shape_on_disk(good):
+    info = json.loads((good / "meta/info.json").read_text())
+    info["features"][C.STATE]["shape"] = [9]
+    (good / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=rf"file-000.parquet: field '{C.STATE}': expected shape \(9,\)"):
+        Dataset(good).episode(0)
+
+
+def test_nan_on_disk(good):
+    p = good / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(p)
+    act = np.stack(t.column(C.ACTION).to_pylist()).astype(np.float32)
+    act[20, 3] = np.inf
+    t = t.set_column(t.column_names.index(C.ACTION), C.ACTION, numpy_to_arrow(act, "float32", [7]))
+    pq.write_table(t, p)
+    with pytest.raises(
+        DatasetError, match=r"file-000.parquet: field 'action': NaN or inf at row 20 \(episode 1\)"
+    ):
+        Dataset(good).column(C.ACTION)
+
+
+def test_episode_index_gap(good):
+    p = good / "meta/episodes/chunk-000/file-000.parquet"
+    t = pq.read_table(p)
+    t = t.filter(pa.array([True, False, True]))
+    pq.write_table(t, p)
+    with pytest.raises(DatasetError, match=r"meta/episodes: field 'episode_index': .*missing \[1\]"):
+        Dataset(good)
+
+
+def test_missing_column(good):
+    p = good / "data/chunk-000/file-000.parquet"
+    pq.write_table(pq.read_table(p).drop_columns([C.TRAJECTORY_STATE]), p)
+    with pytest.raises(DatasetError, match=rf"field '{C.TRAJECTORY_STATE}': column is missing"):
+        Dataset(good).episode(0)
+
+
+def test_unknown_version_and_bad_fps(good):
+    info = json.loads((good / "meta/info.json").read_text())
+    (good / "meta/info.json").write_text(json.dumps({**info, "fps": 0}))
+    with pytest.raises(DatasetError, match="field 'fps'"):
+        Dataset(good)
+    (good / "meta/info.json").write_text(json.dumps({**info, "codebase_version": "v1.6"}))
+    with pytest.raises(DatasetError, match="field 'codebase_version'"):
+        Dataset(good)

@@ -1,0 +1,130 @@
+"""Loader semantics: chunk and padding at episode ends, trajectory stride, human rows, mixing ratios."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from traj2action import constants as C
+from traj2action.data import Dataset, DatasetError
+from traj2action.data.loader import LoaderConfig, TrajectoryDataset, make_loader
+from traj2action.data.synthetic import write_synthetic
+from traj2action.data.transforms import prepare_observation, resize_with_pad
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mix")
+    robot = write_synthetic(
+        root / "robot", "robot", episodes=3, length=40, image_size=32, environment_state_dim=4
+    )
+    human = write_synthetic(
+        root / "human", "human", episodes=2, length=50, image_size=32, cameras=("left",), seed=1
+    )
+    return robot, human
+
+
+def test_robot_chunks_and_padding(pair):
+    robot, _ = pair
+    cfg = LoaderConfig(image_size=32, chunk_size=8, robot_trajectory_fps=10)
+    td = TrajectoryDataset([robot], cfg)
+    ds = Dataset(robot)
+    ep = ds.episode(1)
+    n = len(ep[C.ACTION])
+    base = 40  # episode 1 starts at item 40
+    s = td[base + 5]
+    np.testing.assert_array_equal(s[C.ACTION], ep[C.ACTION][5:13])
+    assert not s[C.ACTION_IS_PAD].any() and s[C.HAS_ACTION]
+    np.testing.assert_array_equal(s[C.STATE], ep[C.STATE][5])
+    np.testing.assert_array_equal(s[C.TRAJECTORY_STATE], ep[C.TRAJECTORY_STATE][5])
+    # trajectory at 10 fps from 30 fps data: stride 3, positions t+3 .. t+24
+    np.testing.assert_array_equal(s[C.TRAJECTORY], ep[C.TRAJECTORY_STATE][5 + 3 * np.arange(1, 9)])
+    assert not s[C.TRAJECTORY_IS_PAD].any()
+    # near the end: last-value repetition and pad flags
+    t = n - 3
+    s = td[base + t]
+    np.testing.assert_array_equal(s[C.ACTION_IS_PAD], np.arange(8) >= 3)
+    np.testing.assert_array_equal(s[C.ACTION][3:], np.repeat(ep[C.ACTION][-1:], 5, 0))
+    np.testing.assert_array_equal(s[C.TRAJECTORY_IS_PAD], np.ones(8, bool))
+    np.testing.assert_array_equal(s[C.TRAJECTORY], np.repeat(ep[C.TRAJECTORY_STATE][-1:], 8, 0))
+    assert s[C.ENVIRONMENT_STATE].shape == (4,)
+    assert s[C.TASK] == "pick up the water bottle" and s["embodiment"] == "robot"
+    for cam in C.CAMERAS:
+        img = s[f"{C.IMAGE_PREFIX}{cam}"]
+        assert img.shape == (3, 32, 32) and img.dtype == np.float32 and img.min() >= -1 and img.max() <= 1
+        assert s[f"{C.IMAGE_MASK_PREFIX}{cam}"]
+
+
+def test_human_rows(pair):
+    robot, human = pair
+    cfg = LoaderConfig(image_size=32, chunk_size=8)
+    td = TrajectoryDataset([robot, human], cfg)
+    s = td[120 + 10]  # human episode 0, frame 10
+    ep = Dataset(human).episode(0)
+    assert not s[C.HAS_ACTION] and s[C.ACTION_IS_PAD].all() and not s[C.ACTION].any() and not s[C.STATE].any()
+    # human trajectory at 30 fps from 30 fps data: stride 1
+    np.testing.assert_array_equal(s[C.TRAJECTORY], ep[C.TRAJECTORY_STATE][11:19])
+    assert s[f"{C.IMAGE_MASK_PREFIX}left"] and not s[f"{C.IMAGE_MASK_PREFIX}ego"]
+    assert (s[f"{C.IMAGE_PREFIX}ego"] == -1).all()
+    assert not s[C.ENVIRONMENT_STATE].any()  # robot has env state, human rows get zeros
+
+
+def test_batches_collate(pair):
+    cfg = LoaderConfig(image_size=32, chunk_size=8, batch_size=6, human_ratio=0.5)
+    b = next(iter(make_loader(list(pair), cfg)))
+    assert b[C.ACTION].shape == (6, 8, 7) and b[C.TRAJECTORY].shape == (6, 8, 3)
+    assert b[f"{C.IMAGE_PREFIX}left"].shape == (6, 3, 32, 32)
+    assert b[C.HAS_ACTION].dtype.is_floating_point is False and len(b[C.TASK]) == 6
+
+
+@pytest.mark.parametrize("ratio", [0.0, 0.25, 0.8, 1.0])
+def test_mixing_ratio(pair, ratio):
+    cfg = LoaderConfig(
+        images=False, chunk_size=4, batch_size=100, human_ratio=ratio, num_samples=4000, seed=3
+    )
+    td = TrajectoryDataset(list(pair), cfg)
+    human = td.is_human
+    idx = np.fromiter(iter(make_loader(td, cfg).sampler), int)
+    frac = human[idx].mean()
+    assert abs(frac - ratio) < 0.03
+    # seeded: same draws again
+    idx2 = np.fromiter(iter(make_loader(td, cfg).sampler), int)
+    np.testing.assert_array_equal(idx, idx2)
+
+
+def test_state_only_and_workers(pair):
+    cfg = LoaderConfig(images=False, chunk_size=4, batch_size=8, num_workers=1, num_samples=16)
+    batches = list(make_loader(list(pair), cfg))
+    assert len(batches) == 2 and f"{C.IMAGE_PREFIX}left" not in batches[0]
+
+
+def test_fps_mismatch_is_an_error(pair, tmp_path):
+    robot, human = pair
+    other = write_synthetic(tmp_path / "r10", "robot", episodes=1, length=20, image_size=32, fps=10)
+    with pytest.raises(DatasetError, match=r"r10.*'fps'.*10 fps mixed with robot data at 30"):
+        TrajectoryDataset([robot, other], LoaderConfig())
+    with pytest.raises(DatasetError, match=r"human.*'fps'.*trajectory fps 7 must divide"):
+        TrajectoryDataset([human], LoaderConfig(human_trajectory_fps=7))
+    with pytest.raises(DatasetError, match=r"'fps'"):
+        TrajectoryDataset([robot], LoaderConfig(robot_fps=10))
+    with pytest.raises(ValueError, match="needs both"):
+        TrajectoryDataset([robot], LoaderConfig()).sample_weights(0.5)
+
+
+def test_prepare_observation_resize_with_pad():
+    img = np.full((20, 40, 3), 255, np.uint8)
+    out = resize_with_pad(img, 32)
+    assert out.shape == (32, 32, 3)
+    assert (out[8:24] == 255).all() and (out[:8] == 0).all() and (out[24:] == 0).all()
+    obs = prepare_observation({C.IMAGE_LEFT: img, C.TRAJECTORY_STATE: [1, 2, 3]}, 32, ("left", "ego"))
+    assert (
+        obs[C.IMAGE_LEFT].shape == (3, 32, 32)
+        and obs[C.IMAGE_LEFT].max() == 1
+        and obs[C.IMAGE_LEFT].min() == -1
+    )
+    assert obs[f"{C.IMAGE_MASK_PREFIX}left"] and not obs[f"{C.IMAGE_MASK_PREFIX}ego"]
+    assert (obs[C.IMAGE_EGO] == -1).all()
+    assert obs[C.TRAJECTORY_STATE].dtype == np.float32 and obs[C.STATE].shape == (8,)
+    # a config object works too
+    obs2 = prepare_observation({C.IMAGE_LEFT: img}, LoaderConfig(image_size=16, cameras=("left",)))
+    assert obs2[C.IMAGE_LEFT].shape == (3, 16, 16)
