@@ -49,21 +49,9 @@ def test_cli_reconstruct_end_to_end(recorded):
 
     root, session, _, _, _ = recorded
     out = root / "dataset"
-    assert (
-        main(
-            [
-                "hand",
-                "reconstruct",
-                "--session",
-                str(session),
-                "--calib",
-                str(root / "calibration.json"),
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
-    )
+    argv = ["hand", "reconstruct", "--session", str(session), "--calib", str(root / "calibration.json")]
+    assert main([*argv, "--out", str(out), "--report", str(root / "report")]) == 0
+    assert (root / "report" / "episode_000000.png").stat().st_size > 10_000
     ds = Dataset(out)
     assert ds.num_episodes == 1 and ds.num_frames == 45
     ep = ds.episode(0)

@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument("--append", action="store_true", help="add episodes to an existing dataset")
     r.add_argument(
+        "--report", type=Path, help="folder for a check picture per episode (trajectory, fit, view)"
+    )
+    r.add_argument(
         "--set",
         nargs="*",
         default=[],
@@ -88,6 +91,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
         cfg,
         lambda _cam: MediaPipeDetector(cfg.detector, hand),
         args.append,
+        report_dir=args.report,
     )
     print(json.dumps(summary, indent=2))
     return 1 if summary["skipped"] else 0

@@ -194,6 +194,22 @@ def write_episode(writer, session: Session, arrays: EpisodeArrays, image_size: t
     return writer.save_episode(meta.task, collect_time_s=meta.collect_time_s, reset_time_s=meta.reset_time_s)
 
 
+def session_keypoints(
+    session: Session,
+    config: ReconstructConfig,
+    detector_factory: Callable[[str], HandDetector] | None = None,
+    progress: bool = False,
+) -> np.ndarray:
+    """(N, V, 21, 3) keypoints of the static views on the reference timeline, MANO-21 order: the session's
+    own ``keypoints_2d.npz`` (unless ``config.use_session_keypoints`` is off), else the detector's."""
+    per_camera = session.keypoints_2d() if config.use_session_keypoints else None
+    if per_camera is None:
+        if detector_factory is None:
+            raise ValueError(f"{session.root}: no keypoints_2d.npz and no detector")
+        per_camera = detect_keypoints(session, detector_factory, progress)
+    return synced_keypoints(session, per_camera)
+
+
 def reconstruct_session(
     session: Session,
     cameras: Mapping[str, Camera],
@@ -204,13 +220,29 @@ def reconstruct_session(
 ) -> FitResult:
     """Detect (or read) 2D keypoints in every static view and fit MANO to all views, frame by frame."""
     cams = check_calibration(session, cameras)
-    per_camera = session.keypoints_2d() if config.use_session_keypoints else None
-    if per_camera is None:
-        if detector_factory is None:
-            raise ValueError(f"{session.root}: no keypoints_2d.npz and no detector")
-        per_camera = detect_keypoints(session, detector_factory, progress)
-    kp = synced_keypoints(session, per_camera)
+    kp = session_keypoints(session, config, detector_factory, progress)
     return MultiViewFitter(layer, cams, config.fit).fit(kp, progress=progress)
+
+
+def _write_report(path: Path, session: Session, cams: Sequence[Camera], fit: FitResult, arrays, kp) -> Path:
+    """The check picture of one session: the left view at its median-error frame."""
+    from .report import fit_report, report_frame
+
+    shown = report_frame(fit)
+    left = session.meta.left_camera
+    view = session.meta.static_cameras.index(left)
+    frame = next(f[left] for t, f in enumerate(session.synced_frames([left])) if t == shown)
+    return fit_report(
+        path,
+        fit,
+        arrays.endpoint,
+        session.meta.fps,
+        shown,
+        frame,
+        cams[view],
+        kp[shown, view],
+        session.root.name,
+    )
 
 
 def reconstruct(
@@ -222,8 +254,10 @@ def reconstruct(
     detector_factory: Callable[[str], HandDetector] | None = None,
     append: bool = False,
     progress: bool = True,
+    report_dir: str | Path | None = None,
 ) -> dict[str, Any]:
     """Write one episode per session into the human dataset ``out``; returns a summary per session.
+    With ``report_dir``, also a check picture per episode (``traj2action.hand.report``).
 
     A session where no frame could be fitted is skipped (listed with the reason); the others are kept."""
     from traj2action.data import DatasetWriter
@@ -251,7 +285,9 @@ def reconstruct(
                     {"session": str(session.root), "reason": "ego camera presence differs"}
                 )
                 continue
-            fit = reconstruct_session(session, cameras, layer, config, detector_factory, progress)
+            cams = check_calibration(session, cameras)
+            kp = session_keypoints(session, config, detector_factory, progress)
+            fit = MultiViewFitter(layer, cams, config.fit).fit(kp, progress=progress)
             if not fit.valid.any():
                 summary["skipped"].append(
                     {"session": str(session.root), "reason": "no frame has two usable views of the hand"}
@@ -259,6 +295,8 @@ def reconstruct(
                 continue
             arrays = episode_arrays(fit, config.gap_fill)
             index = write_episode(writer, session, arrays, tuple(size))
+            if report_dir is not None:
+                _write_report(Path(report_dir) / f"episode_{index:06d}.png", session, cams, fit, arrays, kp)
             ok = fit.valid
             summary["episodes"].append(
                 {
