@@ -127,3 +127,30 @@ def test_cli_end_to_end(tmp_path, scene, capsys):
     # A camera whose images are missing is named in the error.
     assert main([*args, "--out", str(out), "--cameras", "cam0", "nope"]) == 2
     assert "nope" in capsys.readouterr().err
+
+
+def test_cli_board_print(tmp_path):
+    from PIL import Image
+
+    assert (
+        main(
+            [
+                "calib",
+                "board",
+                "--out",
+                str(tmp_path / "b.json"),
+                "--print",
+                str(tmp_path / "b.png"),
+                "--dpi",
+                "100",
+            ]
+        )
+        == 0
+    )
+    assert load_board(tmp_path / "b.json").ids == [0, 1, 2, 3, 4]
+    printed = Image.open(tmp_path / "b.png")
+    assert round(printed.info["dpi"][0]) == 100
+    det = detect_tags([np.asarray(printed)], default_board(), "print")
+    assert sorted(det.corners) == [0, 1, 2, 3, 4]
+    side = np.linalg.norm(det.corners[2][0][1] - det.corners[2][0][0])
+    assert side == pytest.approx(0.07 / 0.0254 * 100, abs=1.5)  # 70 mm at 100 dpi

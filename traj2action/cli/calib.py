@@ -69,7 +69,7 @@ def _image_files(folder: Path) -> list[Path]:
 
 
 def _board(args: argparse.Namespace) -> int:
-    import cv2
+    from PIL import Image
 
     from traj2action.calib.board import default_board, render_board, save_board
 
@@ -78,7 +78,7 @@ def _board(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}")
     if args.print_png:
         img, _ = render_board(board, px_per_m=args.dpi / 0.0254)
-        cv2.imwrite(str(args.print_png), img)
+        Image.fromarray(img).save(args.print_png, dpi=(args.dpi, args.dpi))  # the dpi tag keeps print scale
         print(
             f"wrote {args.print_png} ({img.shape[1]}x{img.shape[0]} px at {args.dpi:g} dpi: print at 100 %)"
         )
