@@ -225,3 +225,26 @@ def test_frame_validation(tmp_path):
         w.save_episode("x")
     with pytest.raises(DatasetError, match="not empty"):
         DatasetWriter.create(tmp_path / "r", fps=30, features=robot_features(32))
+
+
+def test_file_and_chunk_rollover(tmp_path):
+    root = tmp_path / "small_files"
+    rng = np.random.default_rng(0)
+    feats = robot_features(32)
+    w = DatasetWriter.create(
+        root, fps=30, features=feats, chunks_size=2, data_files_size_in_mb=1e-6, video_files_size_in_mb=1e-6
+    )
+    eps = []
+    for e in range(3):
+        ep = [robot_frame(rng, i) for i in range(4 + e)]
+        for f in ep:
+            w.add_frame(f)
+        w.save_episode("t")
+        eps.append(ep)
+    w.close()
+    assert (root / "data/chunk-000/file-001.parquet").exists() and (root / "data/chunk-001/file-000.parquet").exists()
+    assert (root / f"videos/{C.IMAGE_LEFT}/chunk-001/file-000.mp4").exists()
+    ds = Dataset(root)
+    for k, ep in enumerate(eps):
+        np.testing.assert_array_equal(ds.episode(k)[C.ACTION], np.stack([f[C.ACTION] for f in ep]))
+        assert ds.frames(C.IMAGE_EGO, k).shape == (len(ep), 32, 32, 3)
