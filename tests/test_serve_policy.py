@@ -65,3 +65,48 @@ def test_served_checkpoint_drives_the_control_loop(checkpoint):
         rec = L.run_episode(robot, remote, execute_steps=4, max_steps=8, realtime=False, task="t")
     assert rec.stop_reason in (L.MAX_STEPS, L.UNSAFE_ACTION)
     assert len(rec.chunks) >= 1 and rec.chunks[0].action.shape == (cfg.chunk, 7)
+
+
+def test_serve_cli_in_a_subprocess_with_the_stock_client(checkpoint, tmp_path):
+    """`traj2action serve` on a run folder (latest checkpoint's pretrained/), reached by openpi's client."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from traj2action.model import load_pretrained, save_pretrained
+    from traj2action.train.checkpoint import save_checkpoint
+
+    stock = pytest.importorskip("openpi_client.websocket_client_policy")
+    path, cfg = checkpoint
+    policy = load_pretrained(path)
+    run = tmp_path / "run"
+    save_checkpoint(run, 5, lambda d: save_pretrained(policy, d), {"step": 5}, {"name": "test"})
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [sys.executable, "-m", "traj2action.cli.main", "serve", "--checkpoint", str(run), "--host", "127.0.0.1",
+           "--port", str(port), "--seed", "1"]  # fmt: skip
+    log = tmp_path / "serve.log"
+    proc = subprocess.Popen(cmd, stderr=log.open("w"))
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                client = stock.WebsocketClientPolicy(host="127.0.0.1", port=port)
+                break
+            except OSError:
+                assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+                time.sleep(0.3)
+        assert client.get_server_metadata()["action_horizon"] == cfg.chunk
+        out = client.infer(obs_for(cfg))
+        assert out["action"].shape == (cfg.chunk, 7) and np.all(np.isfinite(out["action"]))
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_serve_cli_names_a_folder_without_a_checkpoint(tmp_path):
+    from traj2action.cli.main import main
+
+    assert main(["serve", "--checkpoint", str(tmp_path), "--port", "0"]) == 2
