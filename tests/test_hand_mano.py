@@ -99,7 +99,12 @@ def _official_pickle(tmp_path, data):
         official["J_regressor"] = scipy.sparse.csc_matrix(data["J_regressor"])
         official["bs_style"], official["bs_type"] = "lbs", "lrotmin"
         path = tmp_path / "MANO_RIGHT.pkl"
-        path.write_bytes(pickle.dumps(official, protocol=2))
+        raw = pickle.dumps(official, protocol=2)
+        # Name the modules as the 2017 release does (protocol 2 stores them as plain text).
+        raw = raw.replace(b"numpy._core.multiarray\n", b"numpy.core.multiarray\n")
+        raw = raw.replace(b"scipy.sparse._csc\n", b"scipy.sparse.csc\n")
+        assert b"scipy.sparse.csc\n" in raw and b"numpy.core.multiarray\n" in raw
+        path.write_bytes(raw)
     finally:
         del sys.modules["chumpy"], sys.modules["chumpy.ch"]
     return path

@@ -78,6 +78,8 @@ class _ManoUnpickler(pickle.Unpickler):
         module = {"copy_reg": "copyreg", "__builtin__": "builtins"}.get(module, module)
         if module.startswith("numpy.core"):
             module = "numpy._core" + module[len("numpy.core") :]
+        if module.startswith("scipy.sparse.") and name.endswith("_matrix"):
+            module = "scipy.sparse"  # the release names scipy.sparse.csc, which SciPy 2 removes
         root = module.split(".")[0]
         if root in ("numpy", "scipy", "copyreg", "_codecs") or (
             module == "builtins" and name in _ALLOWED_BUILTINS
