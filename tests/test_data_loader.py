@@ -128,3 +128,15 @@ def test_prepare_observation_resize_with_pad():
     # a config object works too
     obs2 = prepare_observation({C.IMAGE_LEFT: img}, LoaderConfig(image_size=16, cameras=("left",)))
     assert obs2[C.IMAGE_LEFT].shape == (3, 16, 16)
+
+
+@pytest.mark.timeout(120)
+def test_forked_workers_after_parent_decoded(pair):
+    """swscale's thread pool does not survive fork(): converting frames must not deadlock workers."""
+    robot, _ = pair
+    Dataset(robot).frames(C.IMAGE_LEFT, 0)  # the parent decodes (and converts) video first
+    cfg = LoaderConfig(
+        image_size=32, chunk_size=4, batch_size=4, num_workers=1, num_samples=8, mp_context="fork"
+    )
+    batches = list(make_loader([robot], cfg))
+    assert len(batches) == 2 and batches[0][C.IMAGE_LEFT].shape == (4, 3, 32, 32)

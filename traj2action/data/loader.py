@@ -50,9 +50,9 @@ class LoaderConfig:
     drop_last: bool = True
     cache_mb: float = 512  # decoded-frame cache per dataset per worker
     pin_memory: bool = False
-    # worker start method. "spawn" by default: PyAV deadlocks in workers fork()ed from a parent that has
-    # decoded video. Spawned workers re-import the main module: guard scripts with `if __name__ == "__main__"`.
-    mp_context: str | None = "spawn"
+    # worker start method ("fork", "spawn", "forkserver"); None: the platform default. Forked workers are
+    # safe after the parent decoded or encoded video (see traj2action.data.video).
+    mp_context: str | None = None
 
 
 def _as_dataset(src: str | Path | Dataset, cache_mb: float) -> Dataset:
@@ -231,6 +231,6 @@ def make_loader(
         drop_last=cfg.drop_last,
         pin_memory=cfg.pin_memory,
         persistent_workers=cfg.num_workers > 0,
-        # datasets pickle to spawned workers without their caches (see Dataset.__getstate__)
+        # with spawn, datasets pickle to the workers without their caches (see Dataset.__getstate__)
         multiprocessing_context=(cfg.mp_context or None) if cfg.num_workers > 0 else None,
     )

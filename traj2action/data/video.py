@@ -19,6 +19,9 @@ import numpy as np
 from .errors import DatasetError
 
 os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1: errors only
+# Pixel-format conversion runs single-threaded (``threads=1``): swscale's thread pool does not survive
+# fork(), so a loader worker forked from a process that had converted frames would deadlock; at these
+# image sizes the pool buys nothing anyway.
 PIX_FMT = "yuv420p"
 GOP = 2
 _OPTIONS = {
@@ -72,7 +75,7 @@ def encode_frames(path: Path, frames: np.ndarray, fps: float, encoder: str | Non
         st = out.add_stream(encoder, rate=rate, options=dict(_OPTIONS.get(encoder, {})))
         st.width, st.height, st.pix_fmt = w, h, PIX_FMT
         for i in range(n):
-            vf = av.VideoFrame.from_ndarray(frames[i], format="rgb24")
+            vf = av.VideoFrame.from_ndarray(frames[i], format="rgb24").reformat(format=PIX_FMT, threads=1)
             vf.pts = i
             for p in st.encode(vf):
                 out.mux(p)
@@ -159,7 +162,6 @@ def decode_range(path: Path, from_s: float, to_s: float, fps: float, key: str | 
     try:
         with av.open(str(path)) as inp:
             st = inp.streams.video[0]
-            st.codec_context.thread_count = 1  # decoder threads do not survive fork() (loader workers)
             h, w = st.codec_context.height, st.codec_context.width
             out = np.empty((n, h, w, 3), np.uint8)
             seen = np.zeros(n, bool)
@@ -173,7 +175,7 @@ def decode_range(path: Path, from_s: float, to_s: float, fps: float, key: str | 
                     break
                 if i < 0:
                     continue
-                out[i] = frame.to_ndarray(format="rgb24")
+                out[i] = frame.reformat(format="rgb24", threads=1).to_ndarray()
                 seen[i] = True
     except av.error.FFmpegError as e:
         raise DatasetError(path, key, f"cannot decode video: {e}") from e
