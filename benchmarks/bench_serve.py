@@ -71,6 +71,25 @@ def _observation(cfg):
     return obs
 
 
+def _protocol_only(obs, chunk: int, n: int) -> list[float]:
+    """Round trips to an in-process server whose policy returns a fixed chunk: the pure protocol cost
+    (encode, validate, thread hand-offs, decode) for this observation size."""
+    import numpy as np
+
+    from traj2action.serve.client import PolicyClient
+    from traj2action.serve.server import BackgroundServer, PolicyServer, ServerConfig
+
+    reply = {"action": np.zeros((chunk, 7), np.float32), "trajectory": np.zeros((chunk, 3), np.float32)}
+    server = PolicyServer(lambda o: dict(reply), config=ServerConfig(host="127.0.0.1", port=0))
+    out = []
+    with BackgroundServer(server) as port, PolicyClient(f"127.0.0.1:{port}") as client:
+        for _ in range(n + 3):
+            t0 = time.perf_counter()
+            client.infer(obs)
+            out.append(time.perf_counter() - t0)
+    return out[3:]
+
+
 def _median_ms(xs) -> float:
     return round(statistics.median(xs) * 1e3, 3)
 
@@ -134,6 +153,7 @@ def run(args) -> dict:
         finally:
             proc.terminate()
             proc.wait(10)
+    protocol = _protocol_only(obs, cfg.chunk, args.requests)
     return {
         "preset": args.preset,
         "bf16": bool(args.bf16),
@@ -151,5 +171,6 @@ def run(args) -> dict:
         "concurrent_requests": len(done),
         "concurrent_requests_per_s": round(len(done) / wall, 2),
         "concurrent_latency_ms_median": _median_ms(done),
+        "protocol_only_roundtrip_ms_median": _median_ms(protocol),
         "note": "overhead = round trip minus the server's own inference time per request; shared 2-core CPU",
     }
