@@ -26,7 +26,7 @@ def _frames(n, size=32, base=0):
     return np.stack([np.full((size, size, 3), (base + 9 * i) % 250, np.uint8) for i in range(n)])
 
 
-def lerobot_v3_fixture(root, lengths=(6, 4), with_action=True):
+def lerobot_v3_fixture(root, lengths=(6, 4), with_action=True, encoder=None, split_meta=False):
     """What LeRobot v3.0 writes for a so100-like dataset: no embodiment key, no collection times."""
     fps = 30
     feats = {
@@ -34,7 +34,7 @@ def lerobot_v3_fixture(root, lengths=(6, 4), with_action=True):
             "dtype": "video",
             "shape": [32, 32, 3],
             "names": ["height", "width", "channels"],
-            "info": video_info(32, 32, fps, "libsvtav1"),
+            "info": video_info(32, 32, fps, encoder or "libsvtav1"),
         },
         "observation.state": {"dtype": "float32", "shape": [6], "names": [f"j{i}" for i in range(6)]},
         C.TRAJECTORY_STATE: {"dtype": "float32", "shape": [3], "names": ["x", "y", "z"]},
@@ -80,7 +80,7 @@ def lerobot_v3_fixture(root, lengths=(6, 4), with_action=True):
     pq.write_table(table, root / "data/chunk-000/file-000.parquet")
     vid = root / f"videos/{CAM}/chunk-000/file-000.mp4"
     vid.parent.mkdir(parents=True)
-    encode_frames(vid, _frames(n), fps)  # both episodes in one file, back to back
+    encode_frames(vid, _frames(n), fps, encoder)  # both episodes in one file, back to back
     starts = np.cumsum([0, *lengths])
     eps = {
         "episode_index": list(range(len(lengths))),
@@ -99,7 +99,13 @@ def lerobot_v3_fixture(root, lengths=(6, 4), with_action=True):
         "meta/episodes/file_index": [0] * len(lengths),
     }
     (root / "meta/episodes/chunk-000").mkdir(parents=True)
-    pq.write_table(pa.table(eps), root / "meta/episodes/chunk-000/file-000.parquet")
+    if split_meta:  # one metadata file per episode, as LeRobot does when a file grows past its size limit
+        eps["meta/episodes/file_index"] = list(range(len(lengths)))
+        table = pa.table(eps)
+        for e in range(len(lengths)):
+            pq.write_table(table.slice(e, 1), root / f"meta/episodes/chunk-000/file-{e:03d}.parquet")
+    else:
+        pq.write_table(pa.table(eps), root / "meta/episodes/chunk-000/file-000.parquet")
     return cols
 
 
@@ -140,6 +146,34 @@ def test_reads_lerobot_v3_dataset(tmp_path, capsys):
     assert ds.frames(CAM, 2).shape == (3, 32, 32, 3) and ds.frames(CAM, 0).shape == (6, 32, 32, 3)
     eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
     assert "stats/observation.state/mean" in eps.column_names
+
+
+def test_append_to_h264_lerobot_dataset_with_split_metadata(tmp_path):
+    root = tmp_path / "lerobot_h264"
+    lerobot_v3_fixture(root, encoder="libx264", split_meta=True)
+    w = DatasetWriter.open(root)
+    for _ in range(3):
+        w.add_frame(
+            {
+                CAM: _frames(1)[0],
+                "observation.state": np.zeros(6),
+                C.TRAJECTORY_STATE: np.ones(3),
+                "action": np.zeros(6),
+            }
+        )
+    w.save_episode("grab the cube")
+    w.close()
+    # our encoder differs from the file's codec: the new episode goes to a new file, the old one is untouched
+    assert (root / f"videos/{CAM}/chunk-000/file-001.mp4").exists()
+    # only the metadata file of the newest episode was rewritten
+    assert sorted(p.name for p in (root / "meta/episodes/chunk-000").iterdir()) == [
+        "file-000.parquet",
+        "file-001.parquet",
+    ]
+    ds = Dataset(root)
+    assert ds.num_episodes == 3
+    assert ds.frames(CAM, 0).shape == (6, 32, 32, 3) and ds.frames(CAM, 2).shape == (3, 32, 32, 3)
+    assert np.abs(ds.frames(CAM, 1).astype(int) - _frames(10)[6:]).mean() < 6
 
 
 def test_embodiment_inferred_without_action(tmp_path):

@@ -90,6 +90,39 @@ def _tmp_next_to(path: Path) -> Path:
     return Path(name)
 
 
+def probe(path: Path) -> dict | None:
+    """Codec family ("av1", "h264", ...), width and height of the first video stream; None if unreadable."""
+    import av
+
+    try:
+        with av.open(str(path)) as inp:
+            cc = inp.streams.video[0].codec_context
+            name = cc.codec.name if cc.codec else cc.name
+            return {"codec": _FAMILY.get(name, name), "width": cc.width, "height": cc.height}
+    except (av.error.FFmpegError, IndexError):
+        return None
+
+
+_FAMILY = {
+    "libdav1d": "av1",
+    "libaom-av1": "av1",
+    "libsvtav1": "av1",
+    "av1": "av1",
+    "libx264": "h264",
+    "h264": "h264",
+}
+
+
+def can_append(path: Path, height: int, width: int) -> bool:
+    """Whether episodes encoded here can be appended to the mp4 at ``path`` (same codec family and size)."""
+    info = probe(path)
+    return bool(
+        info
+        and info["codec"] == _CODEC_NAME.get(default_encoder(), default_encoder())
+        and (info["height"], info["width"]) == (height, width)
+    )
+
+
 def append_episode(
     path: Path, frames: np.ndarray, fps: float, keep_until_s: float | None
 ) -> tuple[float, float]:
@@ -104,11 +137,11 @@ def append_episode(
     out_path = _tmp_next_to(path)
     try:
         encode_frames(segment, frames, fps)
-        sources = [path, segment] if path.exists() and keep_until_s else [segment]
-        offset_s = 0.0
+        keep = path.exists() and bool(keep_until_s)
+        sources = [path, segment] if keep else [segment]
+        start_s = float(keep_until_s) if keep else 0.0
         with av.open(str(out_path), "w", format="mp4") as out:
             ost = None
-            offset = 0  # in the output stream's time base, set from the first source
             for k, src in enumerate(sources):
                 with av.open(str(src)) as inp:
                     ist = inp.streams.video[0]
@@ -120,33 +153,23 @@ def append_episode(
                         ost.codec_context.pix_fmt = PIX_FMT
                         ost.codec_context.extradata = ist.codec_context.extradata
                         ost.time_base = tb
-                    limit = None
-                    if k == 0 and len(sources) == 2:
-                        limit = round(keep_until_s / tb)
-                    end = 0
+                    is_old = keep and k == 0
+                    limit = round(start_s / tb) if is_old else None
+                    offset = 0 if is_old else round(start_s / tb)  # in this source's time base
                     for p in inp.demux(ist):
-                        if p.dts is None:
+                        if p.dts is None or (limit is not None and p.pts >= limit):
                             continue
-                        if limit is not None and p.pts >= limit:
-                            continue
-                        dur = p.duration or round(1 / (fps * tb))
                         p.pts += offset
                         p.dts += offset
-                        end = max(end, p.pts + dur)
                         p.stream = ost
                         p.time_base = tb
                         out.mux(p)
-                    if k == 0 and len(sources) == 2:
-                        offset = limit
-                        offset_s = float(limit * tb)
-                    else:
-                        offset = end
         os.replace(out_path, path)
     finally:
         for p in (segment, out_path):
             if p.exists():
                 p.unlink()
-    return offset_s, offset_s + len(frames) / fps
+    return start_s, start_s + len(frames) / fps
 
 
 def decode_range(path: Path, from_s: float, to_s: float, fps: float, key: str | None = None) -> np.ndarray:

@@ -25,7 +25,7 @@ from . import stats as S
 from .errors import DatasetError
 from .features import camera_keys, check_value, data_keys, infer_embodiment, normalise_features
 from .io import numpy_to_arrow, read_json, read_parquet, write_json_atomic, write_parquet_atomic
-from .video import append_episode, default_encoder, video_info
+from .video import append_episode, can_append, default_encoder, video_info
 
 _AUTO = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
@@ -267,8 +267,9 @@ class DatasetWriter:
         for k, st in ep_stats.items():
             for s, v in st.items():
                 row[f"stats/{k}/{s}"] = np.asarray(v).tolist()
-        row["meta/episodes/chunk_index"] = 0
-        row["meta/episodes/file_index"] = 0
+        last_row = self.episodes[-1] if self.episodes else {}
+        row["meta/episodes/chunk_index"] = int(last_row.get("meta/episodes/chunk_index", 0))
+        row["meta/episodes/file_index"] = int(last_row.get("meta/episodes/file_index", 0))
         row[L.EP_COLLECT_TIME] = None if collect_time_s is None else float(collect_time_s)
         row[L.EP_RESET_TIME] = None if reset_time_s is None else float(reset_time_s)
         self.episodes.append(row)
@@ -338,7 +339,11 @@ class DatasetWriter:
         fmt = self.info["video_path"] or L.VIDEO_PATH
         path = self.root / fmt.format(video_key=key, chunk_index=chunk, file_index=file)
         if last is not None:
-            if _mb(path) >= float(self.info["video_files_size_in_mb"]):
+            h, w, _ = self.features[key]["shape"]
+            if (
+                _mb(path) >= float(self.info["video_files_size_in_mb"])
+                or (path.exists() and not can_append(path, h, w))  # e.g. another codec (LeRobot's files)
+            ):
                 chunk, file = self._next(chunk, file)
                 path = self.root / fmt.format(video_key=key, chunk_index=chunk, file_index=file)
             else:
@@ -352,14 +357,22 @@ class DatasetWriter:
         }
 
     def _write_episodes(self) -> None:
+        """Rewrite the meta/episodes file that holds the newest episode (others are left untouched)."""
+        last = self.episodes[-1]
+        where = (int(last["meta/episodes/chunk_index"]), int(last["meta/episodes/file_index"]))
+        rows = [
+            r
+            for r in self.episodes
+            if (int(r["meta/episodes/chunk_index"]), int(r["meta/episodes/file_index"])) == where
+        ]
         keys: list[str] = []
-        for r in self.episodes:
+        for r in rows:
             for k in r:
                 if k not in keys:
                     keys.append(k)
         columns = {}
         for k in keys:
-            values = [r.get(k) for r in self.episodes]
+            values = [r.get(k) for r in rows]
             if k == "tasks":
                 columns[k] = pa.array(values, pa.list_(pa.string()))
             elif k in (L.EP_COLLECT_TIME, L.EP_RESET_TIME) or k.endswith("timestamp"):
@@ -372,7 +385,7 @@ class DatasetWriter:
                 columns[k] = pa.array(values, pa.int64())
             else:
                 columns[k] = pa.array(values)
-        path = self.root / L.EPISODES_PATH.format(chunk_index=0, file_index=0)
+        path = self.root / L.EPISODES_PATH.format(chunk_index=where[0], file_index=where[1])
         write_parquet_atomic(path, pa.table(columns))
 
     def _write_meta(self) -> None:
