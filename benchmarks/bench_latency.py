@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 import resource
 import statistics
 import sys
@@ -53,13 +54,20 @@ def _params(policy) -> dict[str, int]:
 
 
 def _time_chunk(policy, obs, repeats: int) -> dict[str, float]:
+    """Wall time, and process CPU time (all threads; steadier than wall time on a shared machine)."""
     policy.sample(obs)  # warm-up: allocator, oneDNN kernels
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         policy.sample(obs)
-        times.append(time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times)}
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return {
+        "median_s": statistics.median(wall),
+        "min_s": min(wall),
+        "max_s": max(wall),
+        "median_cpu_s": statistics.median(cpu),
+    }
 
 
 def _measure(cfg, dtype: torch.dtype, repeats: int, label: str) -> dict:
@@ -98,6 +106,8 @@ def _pair(cfg, dtype, repeats, label) -> dict:
         "traj2action": runs["traj2action"],
         "baseline": runs["baseline"],
         "ratio_traj2action_over_baseline": runs["traj2action"]["median_s"] / runs["baseline"]["median_s"],
+        "cpu_ratio_traj2action_over_baseline": runs["traj2action"]["median_cpu_s"]
+        / runs["baseline"]["median_cpu_s"],
     }
 
 
@@ -109,7 +119,8 @@ def run(args: argparse.Namespace) -> dict:
         "dtype": args.dtype,
         "torch_threads": torch.get_num_threads(),
         "batch_size": 1,
-        "note": "median wall time of one chunk (prefix once + KV cache + Euler steps); shared machine",
+        "note": "one chunk = prefix once + KV cache + Euler steps; medians; machine shared with other jobs",
+        "load_average_1min": os.getloadavg()[0],
     }
     if not args.skip_pi0:
         cfg = override(

@@ -134,5 +134,5 @@ def stacked_forward(
         gate, up = torch.matmul(_rms(x, st.post_norm[i], dtype).view(k, b * n, w), st.gate_up[i]).chunk(
             2, dim=-1
         )
-        x = x + torch.matmul(F.gelu(gate, approximate="tanh") * up, st.down[i]).view(k, b, n, w)
+        x = x + torch.matmul(F.gelu(gate, approximate=cfg.gelu_approximate) * up, st.down[i]).view(k, b, n, w)
     return _rms(x, st.final_norm, dtype)

@@ -27,6 +27,8 @@ class GemmaConfig:
     num_heads: int = 8
     num_kv_heads: int = 1
     head_dim: int = 256
+    # "tanh" is Gemma's GELU; "none" (exact GELU) is ~4x cheaper on CPU, for stacks trained from scratch.
+    gelu_approximate: Literal["tanh", "none"] = "tanh"
 
 
 @frozen
@@ -39,6 +41,7 @@ class VisionConfig:
     depth: int = 27
     mlp_dim: int = 4304
     num_heads: int = 16
+    gelu_approximate: Literal["tanh", "none"] = "tanh"
 
     @property
     def num_patches(self) -> int:
@@ -128,9 +131,11 @@ MODEL_PRESETS.register("pi0", ModelConfig())
 # Trains from scratch on CPU in the simulation: 96 px images, 12 px patches (64 tokens a camera),
 # byte tokenizer. Sized from DESIGN.md section 8 and measured (docs/model.md).
 _SMALL = ModelConfig(
-    vision=VisionConfig(image_size=96, patch_size=12, width=192, depth=4, mlp_dim=768, num_heads=4),
-    vlm=GemmaConfig(width=256, depth=4, mlp_dim=1024, num_heads=4, num_kv_heads=1, head_dim=64),
-    expert=GemmaConfig(width=128, depth=4, mlp_dim=512, num_heads=4, num_kv_heads=1, head_dim=64),
+    vision=VisionConfig(
+        image_size=96, patch_size=12, width=192, depth=4, mlp_dim=768, num_heads=4, gelu_approximate="none"
+    ),
+    vlm=GemmaConfig(width=256, depth=4, mlp_dim=1024, num_heads=4, head_dim=64, gelu_approximate="none"),
+    expert=GemmaConfig(width=128, depth=4, mlp_dim=512, num_heads=4, head_dim=64, gelu_approximate="none"),
     tokenizer="bytes",
     vocab_size=258,
     max_token_len=64,

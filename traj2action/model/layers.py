@@ -36,14 +36,15 @@ class RMSNorm(nn.Module):
 class GemmaMLP(nn.Module):
     """GeGLU; the gate and up projections are one matrix (rows: gate, then up) to halve the matmul calls."""
 
-    def __init__(self, width: int, mlp_dim: int):
+    def __init__(self, width: int, mlp_dim: int, gelu_approximate: str = "tanh"):
         super().__init__()
         self.gate_up_proj = nn.Linear(width, 2 * mlp_dim, bias=False)
         self.down_proj = nn.Linear(mlp_dim, width, bias=False)
+        self.gelu_approximate = gelu_approximate
 
     def forward(self, x: Tensor) -> Tensor:
         gate, up = self.gate_up_proj(x).chunk(2, dim=-1)
-        return self.down_proj(F.gelu(gate, approximate="tanh") * up)
+        return self.down_proj(F.gelu(gate, approximate=self.gelu_approximate) * up)
 
 
 class GemmaLayer(nn.Module):
@@ -61,7 +62,7 @@ class GemmaLayer(nn.Module):
         )
         self.o_proj = nn.Linear(cfg.num_heads * cfg.head_dim, cfg.width, bias=False)
         self.post_attention_layernorm = RMSNorm(cfg.width)
-        self.mlp = GemmaMLP(cfg.width, cfg.mlp_dim)
+        self.mlp = GemmaMLP(cfg.width, cfg.mlp_dim, cfg.gelu_approximate)
 
 
 class GemmaStack(nn.Module):
@@ -106,6 +107,7 @@ class SiglipLayer(nn.Module):
         super().__init__()
         w = cfg.width
         self.num_heads = cfg.num_heads
+        self.gelu_approximate = cfg.gelu_approximate
         self.layer_norm1 = nn.LayerNorm(w, eps=SIGLIP_EPS)
         self.q_proj, self.k_proj, self.v_proj, self.out_proj = (nn.Linear(w, w) for _ in range(4))
         self.layer_norm2 = nn.LayerNorm(w, eps=SIGLIP_EPS)
@@ -121,7 +123,7 @@ class SiglipLayer(nn.Module):
         )
         a = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, w)
         x = x + self.out_proj(a)
-        return x + self.fc2(F.gelu(self.fc1(self.layer_norm2(x)), approximate="tanh"))
+        return x + self.fc2(F.gelu(self.fc1(self.layer_norm2(x)), approximate=self.gelu_approximate))
 
 
 class SiglipVision(nn.Module):
