@@ -59,6 +59,8 @@ def _run(args: argparse.Namespace) -> int:
     cfg = load_device_config(args.config or CONFIG_DIR / "sim.json")
     if args.robot:
         cfg = dataclasses.replace(cfg, robot=args.robot)
+    if cfg.robot == "franka" and not cfg.cameras:
+        raise ValueError("--robot franka needs a device config (--config) with its host and cameras")
     sim = cfg.robot == "sim"
     if sim and args.task is not None and args.task not in C.TASKS:
         raise ValueError(f"--task for the simulation must be one of {C.TASKS}, got {args.task!r}")
