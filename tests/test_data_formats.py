@@ -182,6 +182,16 @@ def test_embodiment_inferred_without_action(tmp_path):
     assert Dataset(root).embodiment == "human"
 
 
+def test_string_features_are_skipped(tmp_path):
+    root = tmp_path / "strings"
+    lerobot_v3_fixture(root)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["language_instruction"] = {"dtype": "string", "shape": [1], "names": None}
+    (root / "meta/info.json").write_text(json.dumps(info))
+    ds = Dataset(root)
+    assert "language_instruction" not in ds.episode(0) and ds.num_frames == 10
+
+
 def v21_fixture(root, lengths=(5, 7)):
     fps = 30
     feats = {
@@ -375,3 +385,30 @@ def test_unknown_version_and_bad_fps(good):
     (good / "meta/info.json").write_text(json.dumps({**info, "codebase_version": "v1.6"}))
     with pytest.raises(DatasetError, match="field 'codebase_version'"):
         Dataset(good)
+
+
+def test_reads_lerobot_image_features(tmp_path):
+    """LeRobot's `image` dtype: PNG bytes in the parquet (HF Image struct), no mp4."""
+    import cv2
+
+    root = tmp_path / "images"
+    lerobot_v3_fixture(root)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["observation.images.wrist"] = {
+        "dtype": "image",
+        "shape": [16, 16, 3],
+        "names": ["height", "width", "channel"],
+    }
+    (root / "meta/info.json").write_text(json.dumps(info))
+    p = root / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(p)
+    imgs = [np.full((16, 16, 3), (10 * i, 0, 255 - 10 * i), np.uint8) for i in range(t.num_rows)]
+    structs = [{"bytes": cv2.imencode(".png", im[..., ::-1])[1].tobytes(), "path": None} for im in imgs]
+    t = t.append_column(
+        "observation.images.wrist",
+        pa.array(structs, pa.struct([("bytes", pa.binary()), ("path", pa.string())])),
+    )
+    pq.write_table(t, p)
+    ds = Dataset(root)
+    got = ds.frames("observation.images.wrist", 1)
+    np.testing.assert_array_equal(got, np.stack(imgs[6:]))

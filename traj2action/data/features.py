@@ -86,7 +86,7 @@ def normalise_features(features: Mapping[str, Any], where: Any = None) -> dict[s
         if ft["dtype"] in ("video", "image"):
             if len(ft["shape"]) != 3 or ft["shape"][2] != 3:
                 raise DatasetError(where, key, f"camera shape must be (H, W, 3), got {ft['shape']}")
-        else:
+        elif ft["dtype"] != "string":  # LeRobot allows string features (e.g. per-frame language)
             try:
                 np.dtype(ft["dtype"])
             except TypeError as e:
@@ -102,8 +102,8 @@ def camera_keys(features: Mapping[str, Any]) -> list[str]:
 
 
 def data_keys(features: Mapping[str, Any]) -> list[str]:
-    """Non-camera features stored in the parquet frame table."""
-    return [k for k, ft in features.items() if ft["dtype"] not in ("video", "image")]
+    """Numeric non-camera features stored in the parquet frame table (string features are skipped)."""
+    return [k for k, ft in features.items() if ft["dtype"] not in ("video", "image", "string")]
 
 
 def infer_embodiment(features: Mapping[str, Any]) -> str:
