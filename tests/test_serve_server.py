@@ -285,3 +285,12 @@ def test_concurrent_requests_are_batched_and_answered_to_the_right_client():
             t.join(30)
     assert not errors and server.requests == 16
     assert max(policy.batch_sizes) > 1 and server.batches < 16
+
+
+def test_run_cli_reports_an_unreachable_server(capsys):
+    from traj2action.cli.main import main
+
+    assert main(["run", "--server", "127.0.0.1:1", "--robot", "kinematic"]) == 2
+    assert "cannot reach a policy server" in capsys.readouterr().err
+    assert main(["run", "--server", "127.0.0.1:1", "--robot", "franka"]) == 2
+    assert "needs a device config" in capsys.readouterr().err

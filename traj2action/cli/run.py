@@ -73,7 +73,11 @@ def _run(args: argparse.Namespace) -> int:
         policy_timeout_s=args.policy_timeout,
     )
     robot = make_robot(cfg, task=args.task if sim else None)
-    client = PolicyClient(args.server)
+    try:
+        client = PolicyClient(args.server)
+    except ConnectionError as e:
+        print(f"traj2action run: error: {e}", file=sys.stderr)
+        return 2
     print(f"[run] server metadata: {json.dumps(client.metadata)}", file=sys.stderr)
     robot.connect()
     summaries = []
