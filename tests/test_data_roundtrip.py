@@ -242,9 +242,52 @@ def test_file_and_chunk_rollover(tmp_path):
         w.save_episode("t")
         eps.append(ep)
     w.close()
-    assert (root / "data/chunk-000/file-001.parquet").exists() and (root / "data/chunk-001/file-000.parquet").exists()
+    assert (root / "data/chunk-000/file-001.parquet").exists() and (
+        root / "data/chunk-001/file-000.parquet"
+    ).exists()
     assert (root / f"videos/{C.IMAGE_LEFT}/chunk-001/file-000.mp4").exists()
     ds = Dataset(root)
     for k, ep in enumerate(eps):
         np.testing.assert_array_equal(ds.episode(k)[C.ACTION], np.stack([f[C.ACTION] for f in ep]))
         assert ds.frames(C.IMAGE_EGO, k).shape == (len(ep), 32, 32, 3)
+
+
+@pytest.mark.parametrize("earlier", [0, 2])
+def test_crash_between_data_and_metadata(tmp_path, monkeypatch, earlier):
+    """Data parquet and mp4 already replaced, then the process dies before meta/episodes is written."""
+    root = tmp_path / "robot"
+    if earlier:
+        write_robot(root, lengths=(5, 6)[:earlier])
+        w = DatasetWriter.open(root)
+    else:
+        w = DatasetWriter.create(root, fps=30, features=robot_features(32))
+    rng = np.random.default_rng(7)
+    for i in range(4):
+        w.add_frame(robot_frame(rng, i))
+
+    def die():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(w, "_write_episodes", die)
+    with pytest.raises(KeyboardInterrupt):
+        w.save_episode("lost")
+    ds = Dataset(root)  # readable, the lost episode is not there
+    assert ds.num_episodes == earlier and ds.num_frames == (11 if earlier else 0)
+    if earlier:
+        assert ds.frames(C.IMAGE_LEFT, 1).shape == (6, 32, 32, 3)
+    # the next append drops the orphan rows and packets
+    w = DatasetWriter.open(root)
+    ep = [robot_frame(rng, i) for i in range(3)]
+    for f in ep:
+        w.add_frame(f)
+    w.save_episode("kept")
+    w.close()
+    ds = Dataset(root)
+    assert ds.num_episodes == earlier + 1
+    np.testing.assert_array_equal(ds.episode(earlier)[C.ACTION], np.stack([f[C.ACTION] for f in ep]))
+    assert ds.frames(C.IMAGE_LEFT, earlier).shape == (3, 32, 32, 3)
+    assert pq.read_metadata(root / "data/chunk-000/file-000.parquet").num_rows == ds.num_frames
+    import av
+
+    with av.open(str(root / f"videos/{C.IMAGE_LEFT}/chunk-000/file-000.mp4")) as c:
+        assert sum(1 for p in c.demux(c.streams.video[0]) if p.dts is not None) == ds.num_frames
