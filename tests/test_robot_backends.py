@@ -394,3 +394,14 @@ def test_stop_key_sets_the_stop_event_and_ends_the_loop():
     keys.disconnect()
     os.close(w)
     assert rec.stop_reason == L.STOPPED and len(rec.sent) < 2000
+
+
+def test_record_cli_reports_a_missing_extra(monkeypatch, tmp_path, capsys):
+    from traj2action.cli.main import main
+    from traj2action.robot.config import CONFIG_DIR
+
+    monkeypatch.setitem(sys.modules, "franky", None)
+    argv = ["record", "robot", "--task", "pick", "--out", str(tmp_path / "ds"), "--config"]
+    assert main([*argv, str(CONFIG_DIR / "franka_example.json")]) == 2
+    assert "pip install 'traj2action[franka]'" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()

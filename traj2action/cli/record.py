@@ -32,12 +32,27 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--instruction", help="language instruction stored with each episode (default: the task's)"
     )
     _device_args(r)
-    r.set_defaults(func=_robot)
+    r.set_defaults(func=_reporting(_robot))
     h = groups.add_parser("human", help="four synchronised cameras into session folders")
     h.add_argument("--out", required=True, type=Path, help="folder of sessions (session_NNNN/)")
     h.add_argument("--task", default="pwb", help="sim task id (scripted) or the instruction text")
     _device_args(h)
-    h.set_defaults(func=_human)
+    h.set_defaults(func=_reporting(_human))
+
+
+def _reporting(handler):
+    """Hardware faults (missing extra, robot refused, camera silent) as one error line, exit status 2."""
+
+    def run(args) -> int:
+        from traj2action.robot.interfaces import HARDWARE_ERRORS
+
+        try:
+            return handler(args)
+        except HARDWARE_ERRORS as e:
+            print(f"traj2action record {args.what}: error: {e}", file=sys.stderr)
+            return 2
+
+    return run
 
 
 def _config(args):

@@ -54,6 +54,7 @@ def _run(args: argparse.Namespace) -> int:
     from traj2action.robot.config import CONFIG_DIR, load_device_config
     from traj2action.robot.control_loop import LoopConfig, run_episode, stop_on_sigint
     from traj2action.robot.factory import make_robot
+    from traj2action.robot.interfaces import HARDWARE_ERRORS
     from traj2action.serve.client import PolicyClient
 
     cfg = load_device_config(args.config or CONFIG_DIR / "sim.json")
@@ -79,7 +80,12 @@ def _run(args: argparse.Namespace) -> int:
         print(f"traj2action run: error: {e}", file=sys.stderr)
         return 2
     print(f"[run] server metadata: {json.dumps(client.metadata)}", file=sys.stderr)
-    robot.connect()
+    try:
+        robot.connect()
+    except HARDWARE_ERRORS as e:
+        client.close()
+        print(f"traj2action run: error: {e}", file=sys.stderr)
+        return 2
     summaries = []
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)

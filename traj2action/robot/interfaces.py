@@ -34,6 +34,10 @@ class MissingExtraError(ImportError):
     """A hardware backend was requested but its optional package is not installed."""
 
 
+# What a hardware setup can raise while connecting or running; commands report these without a traceback.
+HARDWARE_ERRORS = (RobotError, CameraError, MissingExtraError)
+
+
 def require(module: str, extra: str, package: str) -> ModuleType:
     """Import a hardware package, or fail naming the ``pip install traj2action[extra]`` that provides it."""
     try:
