@@ -118,13 +118,13 @@ class Traj2ActionPolicy(nn.Module):
         b = _batch_size(obs)
         embs, valid = [], []
         if cfg.use_images:
-            for cam in cfg.cameras:
-                img, present = _camera(obs, cam, b, cfg.vision.image_size, dev)
-                ctx = torch.no_grad() if cfg.freeze_vision else contextlib.nullcontext()
-                with ctx:
-                    tokens = self.vision(img.to(self.projector.weight.dtype))
-                embs.append(self.projector(tokens))
-                valid.append(present[:, None].expand(b, tokens.shape[1]))
+            cams = [_camera(obs, cam, b, cfg.vision.image_size, dev) for cam in cfg.cameras]
+            images = torch.cat([img for img, _ in cams]).to(self.projector.weight.dtype)  # (n_cam B, 3, S, S)
+            with torch.no_grad() if cfg.freeze_vision else contextlib.nullcontext():
+                tokens = self.vision(images)  # all cameras in one pass
+            for tok, (_, present) in zip(self.projector(tokens).split(b), cams, strict=True):
+                embs.append(tok)
+                valid.append(present[:, None].expand(b, tok.shape[1]))
         if cfg.environment_state_dim:
             env = _vector(obs, C.ENVIRONMENT_STATE, cfg.environment_state_dim, b, dev)
             env = self._norm(C.ENVIRONMENT_STATE, env).to(self.env_proj.weight.dtype)
