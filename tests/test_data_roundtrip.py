@@ -291,3 +291,28 @@ def test_crash_between_data_and_metadata(tmp_path, monkeypatch, earlier):
 
     with av.open(str(root / f"videos/{C.IMAGE_LEFT}/chunk-000/file-000.mp4")) as c:
         assert sum(1 for p in c.demux(c.streams.video[0]) if p.dts is not None) == ds.num_frames
+
+
+def test_multi_file_nan_names_the_episode_and_task_from_frames(tmp_path):
+    root = tmp_path / "r"
+    rng = np.random.default_rng(0)
+    w = DatasetWriter.create(root, fps=30, features=robot_features(32), data_files_size_in_mb=1e-6)
+    for e in range(3):
+        for i in range(4):
+            w.add_frame({**robot_frame(rng, i), "task": f"from frames {e}"})
+        w.save_episode()
+    w.close()
+    ds = Dataset(root)
+    assert ds.tasks == ["from frames 0", "from frames 1", "from frames 2"]
+    p = root / "data/chunk-000/file-001.parquet"
+    t = pq.read_table(p)
+    act = np.stack(t.column(C.ACTION).to_pylist()).astype(np.float32)
+    act[2, 0] = np.nan
+    t = t.set_column(
+        t.column_names.index(C.ACTION), C.ACTION, pa.array(act.tolist(), pa.list_(pa.float32(), 7))
+    )
+    pq.write_table(t, p)
+    with pytest.raises(
+        DatasetError, match=r"file-001.parquet: field 'action': NaN or inf at row 2 \(episode 1\)"
+    ):
+        Dataset(root).episode(0)

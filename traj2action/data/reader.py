@@ -336,15 +336,16 @@ class Dataset:
                 bounds[e] = (pos, pos + len(sel))
                 pos += len(sel)
                 rows.append(sel)
-            take = pa.array(np.concatenate(rows)) if rows else pa.array([], pa.int64())
+            take_np = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+            take = pa.array(take_np, pa.int64())
             t = t.select(keys).take(take)
             for k in keys:
                 ft = self.features[k]
                 arr = arrow_to_numpy(t.column(k), ft["dtype"], ft["shape"], path, k)
                 if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
                     bad = np.flatnonzero(~np.isfinite(arr.reshape(len(arr), -1)).all(1))[0]
-                    ep_bad = int(np.searchsorted(bounds[:, 1], pos - len(arr) + bad, side="right"))
-                    raise DatasetError(path, k, f"NaN or inf at row {int(bad)} (episode {ep_bad})")
+                    row = int(take_np[bad])
+                    raise DatasetError(path, k, f"NaN or inf at row {row} (episode {int(ep_col[row])})")
                 parts[k].append(arr)
         cols = {}
         for k in keys:

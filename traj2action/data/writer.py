@@ -87,6 +87,7 @@ class DatasetWriter:
         self._data = data_keys(self.features)
         self._user_keys = [k for k in self._data if k not in _AUTO] + self._cams
         self._buffer: list[dict[str, np.ndarray]] = []
+        self._buffer_task: str | None = None
         self._closed = False
         self._global_stats: dict[str, Any] | None = None
 
@@ -216,6 +217,8 @@ class DatasetWriter:
                 where, unknown[0], f"not a feature of this dataset (features: {self._user_keys})"
             )
         row = {k: check_value(k, self.features[k], frame[k], where) for k in self._user_keys}
+        if "task" in frame:
+            self._buffer_task = frame["task"]
         if self._cams:
             for k in self._cams:
                 row[k] = np.array(row[k], copy=True)
@@ -224,11 +227,16 @@ class DatasetWriter:
     def discard_episode(self) -> None:
         """Drop the frames buffered since the last save."""
         self._buffer = []
+        self._buffer_task = None
 
     def save_episode(
-        self, task: str, collect_time_s: float | None = None, reset_time_s: float | None = None
+        self, task: str | None = None, collect_time_s: float | None = None, reset_time_s: float | None = None
     ) -> int:
-        """Write the buffered frames as one episode, durably. Returns its episode index."""
+        """Write the buffered frames as one episode, durably. Returns its episode index.
+
+        ``task`` defaults to the ``"task"`` entry of the frames (LeRobot's ``add_frame`` convention)."""
+        if task is None and self._buffer:
+            task = self._buffer_task
         if self._closed:
             raise DatasetError(self.root, None, "writer is closed")
         if not self._buffer:
@@ -279,6 +287,7 @@ class DatasetWriter:
             self.episodes.pop()
             raise
         self._buffer = []
+        self._buffer_task = None
         # global stats: pooled from the previous global stats and this episode
         prev = self._global_stats
         new = {}
