@@ -5,6 +5,7 @@ from traj2action.robot.config import CONFIG_DIR, DeviceConfig, load_device_confi
 
 
 def test_shipped_examples_load():
+    assert load_device_config(CONFIG_DIR / "human_rig_example.json").cameras[3].backend == "opencv"
     sim = load_device_config(CONFIG_DIR / "sim.json")
     assert sim.robot == "sim" and sim.teleop == "scripted"
     franka = load_device_config(CONFIG_DIR / "franka_example.json")
