@@ -13,12 +13,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from traj2action.config import frozen
-from traj2action.geometry import quat_conjugate, quat_multiply, quat_to_axis_angle
+from traj2action.geometry import axis_angle_to_quat, quat_conjugate, quat_multiply, quat_to_axis_angle
 from traj2action.sim.env import HAND_DOWN_QUAT, SimEnv
 from traj2action.sim.robot import DOWN_QUAT
 from traj2action.sim.tasks import Pick
 
 RETREAT_HEIGHT = 0.08  # m, straight up after releasing an object
+YAW_TOLERANCE = 0.1  # rad: a move is done only once the hand is turned as wanted
 
 
 LIFT_HEIGHT = 0.18  # m, how high a pick-only task (PWB) lifts its object above the grasp point
@@ -60,6 +61,7 @@ class _Goal:
     obj: str | None = None
     seconds: float = 0.0
     via: bool = False
+    pick: Pick | None = None  # set on a pick's first phase: where the hand's yaw is chosen
 
 
 class ScriptedExpert:
@@ -69,6 +71,7 @@ class ScriptedExpert:
         self.env, self.p, self.rng = env, profile, rng
         self.dt = 1.0 / env.control_hz
         self.nominal_quat = DOWN_QUAT if env.embodiment == "robot" else HAND_DOWN_QUAT
+        self.target_quat = self.nominal_quat
         self.goals = [g for pick in env.task.plan(env.config) for g in self._phases(pick)]
         self.k = 0
         self.velocity = np.zeros(3)
@@ -105,7 +108,7 @@ class ScriptedExpert:
             return release() + _up(p.clearance)
 
         phases = [
-            _Goal("approach", -1.0, point=hover, via=True),
+            _Goal("approach", -1.0, point=hover, via=True, pick=pick),
             _Goal("move", -1.0, point=grasp),
             _Goal("wait", 1.0, seconds=p.grip_wait),
         ]
@@ -142,6 +145,9 @@ class ScriptedExpert:
         self.timer = 0.0
         self.via_point = None
         self._anchor = self._endpoint() + _up(RETREAT_HEIGHT)
+        if goal.pick is not None:
+            yaw = self._clear_yaw(goal.pick) if goal.pick.free_yaw else 0.0
+            self.target_quat = quat_multiply(axis_angle_to_quat(_up(yaw)), self.nominal_quat)
         if goal.via and self.p.via_offset > 0:
             start, end = self._endpoint(), self._endpoint_goal(goal)
             d = end - start
@@ -172,7 +178,11 @@ class ScriptedExpert:
                     self.via_point = None
                 else:
                     target = self.via_point
-            reached = self.via_point is None and np.linalg.norm(target - pos) < self.p.tolerance
+            reached = (
+                self.via_point is None
+                and np.linalg.norm(target - pos) < self.p.tolerance
+                and np.linalg.norm(self._rotation_error()) < YAW_TOLERANCE
+            )
         v = np.zeros(3) if target is None else self._velocity(target - pos)
         if reached:
             self.k += 1
@@ -188,10 +198,23 @@ class ScriptedExpert:
         self.velocity = p.smoothing * self.velocity + (1 - p.smoothing) * (want + fade * self.noise)
         return self.velocity
 
-    def _rotation(self) -> np.ndarray:
+    def _clear_yaw(self, pick: Pick) -> float:
+        """Yaw in [-pi/2, pi/2] that puts the finger axis (the hand's long side) across the direction to
+        the nearest other object, so the hand does not sweep into it."""
+        here = self.env.body_pos(pick.obj)[:2]
+        others = [self.env.body_pos(n)[:2] for n in self.env.task.bodies if n != pick.obj]
+        if not others:
+            return 0.0
+        d = min(others, key=lambda o: np.linalg.norm(o - here)) - here
+        yaw = np.arctan2(d[1], d[0]) + np.pi / 2  # finger axis is world x at yaw 0
+        return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
+
+    def _rotation_error(self) -> np.ndarray:
         q = self.env.agent.state()[3:7].astype(np.float64)
-        err = quat_to_axis_angle(quat_multiply(self.nominal_quat, quat_conjugate(q)))
-        w = 3.0 * err
+        return quat_to_axis_angle(quat_multiply(self.target_quat, quat_conjugate(q)))
+
+    def _rotation(self) -> np.ndarray:
+        w = 3.0 * self._rotation_error()
         n = np.linalg.norm(w)
         if n > self.p.max_rot_speed:
             w *= self.p.max_rot_speed / n

@@ -45,6 +45,7 @@ class Pick:
     grasp_offset: tuple[float, float, float]
     target: str | None
     place_dz: float = 0.0
+    free_yaw: bool = False  # the object is round: turn the hand to keep its long side clear of neighbours
 
 
 class SimView(Protocol):
@@ -394,8 +395,8 @@ class StackPaperCups(Task):
     def plan(self, cfg):
         grasp = (0.0, 0.0, CUP_HEIGHT - 0.028)
         return (
-            Pick("cup_b", grasp, "cup_a", CUP_HEIGHT + 0.012),
-            Pick("cup_c", grasp, "cup_b", CUP_HEIGHT + 0.012),
+            Pick("cup_b", grasp, "cup_a", CUP_HEIGHT + 0.012, free_yaw=True),
+            Pick("cup_c", grasp, "cup_b", CUP_HEIGHT + 0.012, free_yaw=True),
         )
 
     def _placed(self, view, cup: str, base: str) -> bool:
