@@ -36,6 +36,9 @@ class EvalConfig:
     seed: int = 0  # trial k samples its flow-matching noise from seed + k
     videos: int = 3  # record the first ``videos`` trials
     video_camera: str = "left"
+    # CPU threads for the policy while evaluating (0: leave torch's setting). One observation at a time
+    # means small matrices, where a second thread mostly waits; on a shared machine it is ~10x slower.
+    torch_threads: int = 1
 
 
 def trial_indices(cfg: EvalConfig) -> list[int]:
@@ -182,6 +185,9 @@ def evaluate_checkpoint(
     fn = ModelPolicy(policy, InferenceConfig())
     metric = task_metric(task)
     t0 = time.monotonic()
+    threads = torch.get_num_threads()
+    if cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
     robot.connect()
     try:
         rows, records, videos = run_trials(
@@ -189,6 +195,7 @@ def evaluate_checkpoint(
         )
     finally:
         robot.disconnect()
+        torch.set_num_threads(threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     video_paths = write_videos(out, videos, fps=cfg.control_hz)
