@@ -286,7 +286,7 @@ class SimEnv(gym.Env):
                 self.data.mocap_quat[body.mocapid[0]] = wxyz
             else:
                 adr = self.model.jnt_qposadr[body.jntadr[0]]
-                z = self.task.spawn_z(name, x, y)
+                z = self.task.free_bodies[name] + 0.001  # let it settle onto the table
                 self.data.qpos[adr : adr + 7] = (x, y, z, *wxyz)
             placed.add(name)
         missing = set(self.task.bodies) - placed

@@ -8,6 +8,7 @@ demonstrator performs, and its predicates. Predicates read the simulation throug
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
@@ -82,7 +83,7 @@ def _scatter(rng: np.random.Generator, n: int, box, min_dist: float, avoid=()) -
     raise RuntimeError(f"cannot place {n} objects {min_dist} m apart in {box}")
 
 
-class Task:
+class Task(abc.ABC):
     """Base class; subclasses fill in objects, sampling, plan and success."""
 
     name: str = ""
@@ -91,21 +92,21 @@ class Task:
     max_seconds: float = 15.0
     num_waypoints: int = 0
 
+    @abc.abstractmethod
     def text(self, cfg: EpisodeConfig) -> str:
-        raise NotImplementedError
+        """The language instruction."""
 
-    def spawn_z(self, name: str, x: float, y: float) -> float:
-        """Height of a free body's origin when a configuration puts it at (x, y)."""
-        return self.free_bodies[name] + 0.001
-
+    @abc.abstractmethod
     def objects_xml(self) -> str:
-        raise NotImplementedError
+        """MJCF bodies of the task's objects."""
 
+    @abc.abstractmethod
     def sample(self, rng: np.random.Generator, **kwargs) -> EpisodeConfig:
-        raise NotImplementedError
+        """A random configuration."""
 
+    @abc.abstractmethod
     def plan(self, cfg: EpisodeConfig) -> tuple[Pick, ...]:
-        raise NotImplementedError
+        """The demonstrator's pick-and-place steps."""
 
     def eval_configs(self) -> list[EpisodeConfig]:
         rng = np.random.default_rng([EVAL_SEED, TASK_IDS.index(self.name)])
