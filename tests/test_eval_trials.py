@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 
 from traj2action import constants as C
-from traj2action.eval.evaluate import EvalConfig, check_trained_for, run_trials, summary_of, trial_indices
+from traj2action.eval.evaluate import (
+    EvalConfig,
+    check_trained_for,
+    run_trials,
+    sim_reset_options,
+    summary_of,
+    trial_indices,
+)
 from traj2action.eval.report import plot_trajectories, write_json, write_videos
 from traj2action.robot.kinematic import KinematicRobot, KinematicRobotConfig
 
@@ -105,7 +112,8 @@ def test_scripted_sim_expert_success_is_reproduced_through_the_loop():
 
     def direct(k):
         env = make_env("pwb", render=False, image_size=16)
-        env.reset(options={"config_index": k})
+        options = sim_reset_options(k, "random")
+        env.reset(seed=options.pop("seed"), options=options)
         expert = make_expert(env, np.random.default_rng(k))
         for _ in range(limit):
             *_, info = env.step(expert.act())

@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -23,6 +23,7 @@ from traj2action.robot.interfaces import Robot
 from .metrics import summarise
 
 NUM_CONFIGS = 50
+START_SEED = 10_000
 
 
 @frozen
@@ -30,6 +31,10 @@ class EvalConfig:
     trials: int = NUM_CONFIGS  # the first ``trials`` of the task's fixed configurations
     first_config: int = 0
     configs: tuple[int, ...] | None = None  # explicit configuration indices (overrides trials/first_config)
+    # Where trial k starts the arm: "random" draws a start pose from the demonstrations' start box with
+    # seed START_SEED + k (fixed per trial, inside the training distribution); "home" uses the env's home
+    # pose, which the scripted demonstrations never start from.
+    start: Literal["random", "home"] = "random"
     execute_steps: int = 10  # actions executed from each predicted chunk
     max_steps: int | None = None  # actions per trial; None: the task's time limit at control_hz
     control_hz: float = 30.0
@@ -87,7 +92,7 @@ def run_trials(
     task: str,
     metric: str,
     cfg: EvalConfig,
-    reset_options: Callable[[int], Mapping[str, Any]] = lambda k: {"config_index": k},
+    reset_options: Callable[[int], Mapping[str, Any]] | None = None,
     progress: bool = True,
     policy_images: bool = True,
 ) -> tuple[list[dict[str, Any]], list[EpisodeRecord], dict[int, list[np.ndarray]]]:
@@ -100,6 +105,7 @@ def run_trials(
         control_hz=cfg.control_hz, execute_steps=cfg.execute_steps, max_steps=cfg.max_steps, realtime=False
     )
     indices = trial_indices(cfg)
+    reset_options = reset_options or (lambda k: sim_reset_options(k, cfg.start))
     rows, records, videos = [], [], {}
     bar = tqdm(indices, desc=f"eval {task}", unit="trial", disable=not progress, dynamic_ncols=True)
     successes = 0
@@ -117,6 +123,13 @@ def run_trials(
         successes += bool(row["success"])
         bar.set_postfix(success=f"{successes}/{n + 1}")
     return rows, records, videos
+
+
+def sim_reset_options(k: int, start: str) -> dict[str, Any]:
+    """Reset options of fixed configuration ``k`` for the simulated robot."""
+    if start == "home":
+        return {"config_index": k, "start": "home"}
+    return {"config_index": k, "start": "random", "seed": START_SEED + k}
 
 
 def summary_of(rows: Sequence[Mapping[str, Any]], metric: str) -> dict[str, Any]:
