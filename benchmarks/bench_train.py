@@ -26,6 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--loader-steps", type=int, default=4, help="timed steps through the data loader (0: skip)"
     )
+    p.add_argument("--no-fp32", action="store_true", help="skip the fp32 comparison of a bf16 preset")
 
 
 def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
