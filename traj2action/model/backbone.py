@@ -19,6 +19,12 @@ from traj2action.model.layers import GEMMA_EPS, GemmaStack, rope, rope_tables
 KVCache = list[tuple[Tensor, Tensor]]  # per layer: keys, values (B, kv_heads, L_prefix, head_dim), roped
 
 
+def additive_mask(mask: Tensor, dtype: torch.dtype) -> Tensor:
+    """Bool (B, Lq, Lk) -> additive (B, 1, Lq, Lk): 0 where allowed, -inf elsewhere. Built once per forward;
+    SDPA on CPU runs about twice as fast with it as with a bool mask it must convert in every layer."""
+    return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill(~mask, float("-inf"))[:, None]
+
+
 def mot_forward(
     stacks: list[GemmaStack],
     xs: list[Tensor],
@@ -35,7 +41,7 @@ def mot_forward(
     cfg = stacks[0].cfg
     lengths = [x.shape[1] for x in xs]
     b = xs[0].shape[0]
-    attn_mask = mask[:, None]  # (B, 1, Lq, Lk)
+    attn_bias = None
     heads = (cfg.num_heads, cfg.num_kv_heads, cfg.num_kv_heads)
     cos, sin = rope_tables(positions, cfg.head_dim)
     cache: KVCache = []
@@ -52,7 +58,9 @@ def mot_forward(
         if past is not None:
             k = torch.cat([past[i][0].to(k.dtype), k], dim=2)
             v = torch.cat([past[i][1].to(v.dtype), v], dim=2)
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, enable_gqa=True)
+        if attn_bias is None:
+            attn_bias = additive_mask(mask, q.dtype)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_bias, enable_gqa=True)
         a = a.transpose(1, 2).reshape(b, q.shape[2], cfg.num_heads * cfg.head_dim)
         outs = []
         for layer, x, a_i in zip(layers, xs, a.split(lengths, dim=1), strict=True):
@@ -115,7 +123,7 @@ def stacked_forward(
     heads = (cfg.num_heads, cfg.num_kv_heads, cfg.num_kv_heads)
     dtype = st.qkv[0].dtype
     cos, sin = rope_tables(positions, cfg.head_dim)
-    attn_mask = mask[:, None]
+    attn_bias = additive_mask(mask, dtype)
     x = x.to(dtype)
     for i in range(cfg.depth):
         qkv = torch.matmul(_rms(x, st.in_norm[i], dtype).view(k, b * n, w), st.qkv[i])
@@ -128,7 +136,7 @@ def stacked_forward(
         q, kk = rope(q, cos, sin), rope(kk, cos, sin)
         kk = torch.cat([past[i][0].to(dtype), kk], dim=2)
         v = torch.cat([past[i][1].to(dtype), v], dim=2)
-        a = F.scaled_dot_product_attention(q, kk, v, attn_mask=attn_mask, enable_gqa=True)  # (B, H, kL, D)
+        a = F.scaled_dot_product_attention(q, kk, v, attn_mask=attn_bias, enable_gqa=True)  # (B, H, kL, D)
         a = a.view(b, cfg.num_heads, k, n, cfg.head_dim).permute(2, 0, 3, 1, 4).reshape(k, b * n, -1)
         x = x + torch.matmul(a, st.o[i]).view(k, b, n, w)
         gate, up = torch.matmul(_rms(x, st.post_norm[i], dtype).view(k, b * n, w), st.gate_up[i]).chunk(
