@@ -39,7 +39,7 @@ SCALES = {
         steps=1500,
         trials=50,
         image_size=96,
-        overrides=("save_every=500", "schedule.decay_steps=1500"),
+        overrides=("save_every=500", "schedule.decay_steps=1500", "torch_threads=1"),
     ),
     # Smoke test of the suite definitions.
     "tiny": SuiteScale(

@@ -63,6 +63,9 @@ class TrainConfig:
     log_every: int = 10
     log_with: tuple[str, ...] = ("tensorboard",)  # add "wandb" for Weights & Biases (optional extra)
     num_workers: int = 0  # data-loader worker processes
+    # CPU threads for torch (0: torch's default). On a shared CPU one thread can be >10x faster than two:
+    # a second OpenMP thread spins waiting for a core another process holds (docs/training.md).
+    torch_threads: int = 0
 
     def validate(self) -> TrainConfig:
         self.model.validate()
@@ -84,7 +87,15 @@ class TrainConfig:
 
 
 # Fields that may change between the first run and a resume without changing what is trained.
-RESUMABLE_FIELDS = ("steps", "save_every", "keep_checkpoints", "log_every", "log_with", "num_workers")
+RESUMABLE_FIELDS = (
+    "steps",
+    "save_every",
+    "keep_checkpoints",
+    "log_every",
+    "log_with",
+    "num_workers",
+    "torch_threads",
+)
 
 
 def with_variant(cfg: TrainConfig, variant: str) -> TrainConfig:

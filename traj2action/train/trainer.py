@@ -150,6 +150,8 @@ def train(
         (run_dir / ck.TRAIN_CONFIG).write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
     accelerator.wait_for_everyone()
 
+    if cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
     latest = ck.latest_checkpoint(run_dir)
     seed_everything(cfg.seed + accelerator.process_index)
     if latest is not None:
