@@ -33,7 +33,19 @@ class DemoScale:
 
 SCALES = {
     "default": DemoScale(
-        robot_demos=30, human_demos=60, preset="sim-state", steps=300, trials=20, image_size=96
+        robot_demos=30,
+        human_demos=60,
+        preset="sim-state",
+        steps=600,
+        trials=20,
+        image_size=96,
+        # One torch thread: on this shared 2-core machine it trains >10x faster than two (docs/training.md).
+        overrides=(
+            "save_every=300",
+            "schedule.warmup_steps=50",
+            "schedule.decay_steps=600",
+            "torch_threads=1",
+        ),
     ),
     "tiny": DemoScale(
         robot_demos=2,
