@@ -80,11 +80,11 @@ class StackedExperts:
     """
 
     in_norm: list[Tensor]
-    qkv: list[Tensor]  # (k, W, (H + 2 KV) D)
-    o: list[Tensor]  # (k, H D, W)
+    qkv: list[Tensor]  # (k, (H + 2 KV) D, W), nn.Linear layout
+    o: list[Tensor]  # (k, W, H D)
     post_norm: list[Tensor]
-    gate_up: list[Tensor]  # (k, W, 2 M)
-    down: list[Tensor]  # (k, M, W)
+    gate_up: list[Tensor]  # (k, 2 M, W)
+    down: list[Tensor]  # (k, W, M)
     final_norm: Tensor
 
 
@@ -93,7 +93,8 @@ def stack_experts(stacks: list[GemmaStack], dtype: torch.dtype) -> StackedExpert
         return (1.0 + torch.stack(ws).float())[:, None, None, :]
 
     def mat(ws: list[Tensor]) -> Tensor:
-        return torch.stack([w.t() for w in ws]).to(dtype)
+        # (k, out, in), used as .mT: a plain stack copies at memory speed; one expert is only a view.
+        return (ws[0][None] if len(ws) == 1 else torch.stack(ws)).to(dtype)
 
     layers = [[s.layers[i] for s in stacks] for i in range(stacks[0].cfg.depth)]
     return StackedExperts(
@@ -126,7 +127,7 @@ def stacked_forward(
     attn_bias = additive_mask(mask, dtype)
     x = x.to(dtype)
     for i in range(cfg.depth):
-        qkv = torch.matmul(_rms(x, st.in_norm[i], dtype).view(k, b * n, w), st.qkv[i])
+        qkv = torch.matmul(_rms(x, st.in_norm[i], dtype).view(k, b * n, w), st.qkv[i].mT)
         qkv = (
             qkv.view(k, b, n, sum(heads), cfg.head_dim)
             .permute(1, 3, 0, 2, 4)
@@ -138,9 +139,11 @@ def stacked_forward(
         v = torch.cat([past[i][1].to(dtype), v], dim=2)
         a = F.scaled_dot_product_attention(q, kk, v, attn_mask=attn_bias, enable_gqa=True)  # (B, H, kL, D)
         a = a.view(b, cfg.num_heads, k, n, cfg.head_dim).permute(2, 0, 3, 1, 4).reshape(k, b * n, -1)
-        x = x + torch.matmul(a, st.o[i]).view(k, b, n, w)
-        gate, up = torch.matmul(_rms(x, st.post_norm[i], dtype).view(k, b * n, w), st.gate_up[i]).chunk(
+        x = x + torch.matmul(a, st.o[i].mT).view(k, b, n, w)
+        gate, up = torch.matmul(_rms(x, st.post_norm[i], dtype).view(k, b * n, w), st.gate_up[i].mT).chunk(
             2, dim=-1
         )
-        x = x + torch.matmul(F.gelu(gate, approximate=cfg.gelu_approximate) * up, st.down[i]).view(k, b, n, w)
+        x = x + torch.matmul(F.gelu(gate, approximate=cfg.gelu_approximate) * up, st.down[i].mT).view(
+            k, b, n, w
+        )
     return _rms(x, st.final_norm, dtype)
