@@ -26,7 +26,7 @@ from traj2action.constants import (
 )
 from traj2action.geometry import axis_angle_to_quat, quat_multiply
 from traj2action.sim.hand import Hand, hand_xml
-from traj2action.sim.robot import DOWN_QUAT, HOME_QPOS, Panda
+from traj2action.sim.robot import DOWN_QUAT, FINGER_OPEN, HOME_QPOS, Panda
 from traj2action.sim.scene import ALL_CAMERAS, CAMERA_FOVY, STATIC_CAMERAS, build_xml, panda_xml
 from traj2action.sim.tasks import EpisodeConfig, get_task
 
@@ -300,9 +300,8 @@ class SimEnv(gym.Env):
 
     def _place_agent(self, random_start: bool) -> None:
         if self.embodiment == "robot":
-            self.agent.closed = False
             self.agent.set_gripper(False)
-            self.data.qpos[self.agent.finger_qpos] = 0.04
+            self.data.qpos[self.agent.finger_qpos] = FINGER_OPEN
             if random_start:
                 self.agent.solve_ik(*self._start_pose(ROBOT_START_BOX, DOWN_QUAT))
             else:
