@@ -27,6 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--loader-steps", type=int, default=4, help="timed steps through the data loader (0: skip)"
     )
     p.add_argument("--no-fp32", action="store_true", help="skip the fp32 comparison of a bf16 preset")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
 
 
 def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
@@ -75,6 +76,8 @@ def run(args: argparse.Namespace) -> dict:
     from traj2action.train.optim import build_optimizer
     from traj2action.train.sampler import StepBatchSampler
 
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     cfg = with_variant(TRAIN_PRESETS[args.preset], args.variant)
     if args.batch_size:
         cfg = override(cfg, [f"batch_size={args.batch_size}"])
