@@ -27,17 +27,21 @@ def _demo(task: str, embodiment: str, seed: int, options=None):
             return info, history
 
 
-LONG = pytest.mark.slow  # the two-step tasks take 5-15 s per demo on this CPU
-
-
-@pytest.mark.parametrize(
-    "task", ["pwb", "ptt", pytest.param("srp", marks=LONG), pytest.param("spc", marks=LONG)]
-)
+@pytest.mark.parametrize("task", TASKS)
 @pytest.mark.parametrize("embodiment", ["robot", "human"])
 def test_scripted_demo_succeeds(task, embodiment):
     for seed in (1, 2):
         info, _ = _demo(task, embodiment, seed)
         assert info["success"], (task, embodiment, seed, info)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)  # ~30 s per task on an idle machine; much longer when the CPU is shared
+@pytest.mark.parametrize("task", TASKS)
+def test_robot_expert_solves_the_eval_configs(task):
+    """The issue's bar: at least 95% scripted success on the 50 evaluation configurations."""
+    wins = sum(_demo(task, "robot", k, options={"config_index": k})[0]["success"] for k in range(50))
+    assert wins >= 48, f"{task}: {wins}/50"
 
 
 def test_human_is_faster_than_robot():
@@ -46,7 +50,7 @@ def test_human_is_faster_than_robot():
     assert 2.0 < robot / human < 4.5
 
 
-@pytest.mark.parametrize("task", [pytest.param("srp", marks=LONG), "spc"])
+@pytest.mark.parametrize("task", ["srp", "spc"])
 def test_waypoints_fire_in_order(task):
     info, history = _demo(task, "robot", 0, options={"config_index": 0})
     assert info["success"] and history[-1] == 8
