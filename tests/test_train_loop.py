@@ -91,6 +91,15 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     assert [m["step"] for m in read_metrics(tmp_path / "b")] == [1, 2, 3]
 
 
+def test_gradient_accumulation_runs_end_to_end(tmp_path):
+    # Two micro-batches of 2 hold the rows of one batch of 4 (test_train_optim checks the indices), so the
+    # loss is close; not equal, as each micro-batch draws its own noise and flow times.
+    one = train(_cfg("steps=1"), tmp_path / "one", _data(), progress=False)
+    two = train(_cfg("steps=1", "grad_accum=2"), tmp_path / "two", _data(), progress=False)
+    assert two.step == 1 and np.isfinite(two.last_losses["loss"])
+    assert abs(two.last_losses["loss"] - one.last_losses["loss"]) < 0.5 * one.last_losses["loss"]
+
+
 def test_rerun_of_finished_run_does_nothing(tmp_path):
     train(_cfg("steps=1"), tmp_path / "r", _data(), progress=False)
     again = train(_cfg("steps=1"), tmp_path / "r", _data(), progress=False)
