@@ -108,6 +108,14 @@ def stack_experts(stacks: list[GemmaStack], dtype: torch.dtype) -> StackedExpert
     )
 
 
+def _bmm(x: Tensor, w: Tensor) -> Tensor:
+    """(k, N, in) x (k, out, in) -> (k, N, out). One expert goes through F.linear: on CPU a batch-1
+    matmul against a transposed weight falls to a kernel ~25x slower than the linear one."""
+    if w.shape[0] == 1:
+        return F.linear(x[0], w[0])[None]
+    return torch.matmul(x, w.mT)
+
+
 def _rms(x: Tensor, scale: Tensor, dtype: torch.dtype) -> Tensor:
     return (F.rms_norm(x.float(), (x.shape[-1],), eps=GEMMA_EPS) * scale).to(dtype)
 
@@ -127,7 +135,7 @@ def stacked_forward(
     attn_bias = additive_mask(mask, dtype)
     x = x.to(dtype)
     for i in range(cfg.depth):
-        qkv = torch.matmul(_rms(x, st.in_norm[i], dtype).view(k, b * n, w), st.qkv[i].mT)
+        qkv = _bmm(_rms(x, st.in_norm[i], dtype).view(k, b * n, w), st.qkv[i])
         qkv = (
             qkv.view(k, b, n, sum(heads), cfg.head_dim)
             .permute(1, 3, 0, 2, 4)
@@ -139,11 +147,7 @@ def stacked_forward(
         v = torch.cat([past[i][1].to(dtype), v], dim=2)
         a = F.scaled_dot_product_attention(q, kk, v, attn_mask=attn_bias, enable_gqa=True)  # (B, H, kL, D)
         a = a.view(b, cfg.num_heads, k, n, cfg.head_dim).permute(2, 0, 3, 1, 4).reshape(k, b * n, -1)
-        x = x + torch.matmul(a, st.o[i].mT).view(k, b, n, w)
-        gate, up = torch.matmul(_rms(x, st.post_norm[i], dtype).view(k, b * n, w), st.gate_up[i].mT).chunk(
-            2, dim=-1
-        )
-        x = x + torch.matmul(F.gelu(gate, approximate=cfg.gelu_approximate) * up, st.down[i].mT).view(
-            k, b, n, w
-        )
+        x = x + _bmm(a, st.o[i]).view(k, b, n, w)
+        gate, up = _bmm(_rms(x, st.post_norm[i], dtype).view(k, b * n, w), st.gate_up[i]).chunk(2, dim=-1)
+        x = x + _bmm(F.gelu(gate, approximate=cfg.gelu_approximate) * up, st.down[i]).view(k, b, n, w)
     return _rms(x, st.final_norm, dtype)
