@@ -338,7 +338,7 @@ def test_overfitting_a_handful_of_samples_drives_both_losses_near_zero():
 
         def mean_losses(seed):
             runs = [_loss(policy, batch, seed=seed + i) for i in range(8)]
-            return {k: float(torch.stack([r[k] for r in runs]).mean()) for k in runs[0]}
+            return {k: float(torch.stack([r[k].detach() for r in runs]).mean()) for k in runs[0]}
 
         first = mean_losses(10_000)
         for step in range(800):
