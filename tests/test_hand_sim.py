@@ -11,7 +11,7 @@ from traj2action.cli.main import main
 def test_reconstruct_simulated_human_episode(tmp_path, capsys):
     from traj2action.data import Dataset
     from traj2action.hand.reconstruct import VALID
-    from traj2action.sim.collect import collect
+    from traj2action.sim.collection import collect
 
     collect("pwb", "human", episodes=1, out_dir=tmp_path / "sim", image_size=64, progress=False)
     assert (

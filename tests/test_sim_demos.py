@@ -11,7 +11,7 @@ import pytest
 from traj2action.constants import ACTION, HAND_KEYPOINTS_3D, STATE, TASKS, TRAJECTORY_STATE
 from traj2action.geometry import apply_delta
 from traj2action.sim import collect, make_env
-from traj2action.sim.collect import CAMERAS_META, KEYPOINTS_2D_PREFIX, project
+from traj2action.sim.collection import CAMERAS_META, KEYPOINTS_2D_PREFIX, project
 from traj2action.sim.experts import make_expert
 
 

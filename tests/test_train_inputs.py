@@ -4,7 +4,7 @@ import pytest
 
 from traj2action.cli.main import main
 from traj2action.data import DatasetWriter, robot_features
-from traj2action.sim.collect import collect
+from traj2action.sim.collection import collect
 
 
 @pytest.fixture(scope="module")

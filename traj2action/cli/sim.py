@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from traj2action.sim.collect import collect
+    from traj2action.sim.collection import collect
 
     summary = collect(
         args.task,

@@ -58,7 +58,7 @@ class RunSpec:
 
 def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Path:
     """The dataset of ``spec`` under ``data_root``, collected unless a finished copy is there."""
-    from traj2action.sim.collect import collect
+    from traj2action.sim.collection import collect
 
     out = Path(data_root) / spec.name
     if (out / DONE).is_file():

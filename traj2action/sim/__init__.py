@@ -11,8 +11,8 @@ from traj2action.sim.tasks import EpisodeConfig, eval_configs, get_task
 
 
 def collect(*args, **kwargs):
-    """Record scripted demonstrations into a dataset; see :func:`traj2action.sim.collect.collect`."""
-    from traj2action.sim.collect import collect as _collect
+    """Record scripted demonstrations into a dataset; see :func:`traj2action.sim.collection.collect`."""
+    from traj2action.sim.collection import collect as _collect
 
     return _collect(*args, **kwargs)
 
