@@ -154,13 +154,14 @@ def test_stop_event_ends_cleanly():
 
 
 def test_sigint_sets_the_stop_event():
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN when the suite runs in a background job
     with L.stop_on_sigint() as stop:
         timer = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT))
         timer.start()
         rec = L.run_episode(KinematicRobot(), constant_policy(), stop=stop, control_hz=100, max_steps=1000)
         timer.join()
     assert rec.stop_reason == L.STOPPED and 0 < len(rec.sent) < 1000
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) == before
 
 
 class Failing(KinematicRobot):

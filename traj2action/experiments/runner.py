@@ -13,19 +13,13 @@ from typing import Any
 from .pipeline import RunSpec, ensure_evaluated, ensure_trained, result_row
 from .suites import SCALES, suite_runs
 
-_REPO = Path(__file__).resolve().parents[2]
-# The paper's figures ship beside the repository (../shared) or inside a checkout's shared/.
-PAPER_REFERENCES = (
-    _REPO / "shared" / "paper_reference.json",
-    _REPO.parent / "shared" / "paper_reference.json",
-)
+# The paper's reported figures (real-robot results and settings), shipped with the package so that a
+# clone or an installed wheel has them.
+PAPER_REFERENCE = Path(__file__).with_name("paper_reference.json")
 
 
 def load_paper_reference() -> dict[str, Any]:
-    for path in PAPER_REFERENCES:
-        if path.is_file():
-            return json.loads(path.read_text())
-    return {}
+    return json.loads(PAPER_REFERENCE.read_text())
 
 
 def paper_figure(suite: str, row: dict[str, Any], paper: dict[str, Any]) -> float | None:
