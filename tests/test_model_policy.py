@@ -175,6 +175,24 @@ def test_cached_sampling_equals_uncached_and_noise_makes_it_deterministic(varian
     assert not torch.allclose(d["action"], a["action"])
 
 
+def test_stacked_expert_weights_are_reused_until_a_weight_changes():
+    policy, cfg = _policy("traj2action")
+    policy.eval()
+    obs = synthetic_batch(cfg, 1)
+    before = policy.sample(obs, noise=_noise(cfg, 1))
+    stacked = policy._stacked
+    policy.sample(obs, noise=_noise(cfg, 1))
+    assert policy._stacked is stacked  # no re-stacking between chunks
+    with torch.no_grad():
+        policy.trajectory_expert.layers[0].mlp.down_proj.weight.mul_(3.0)  # as an optimiser step would
+    cached = policy.sample(obs, noise=_noise(cfg, 1))
+    uncached = policy.sample(obs, noise=_noise(cfg, 1), use_cache=False)
+    assert policy._stacked is not stacked
+    assert not torch.allclose(cached["trajectory"], before["trajectory"])
+    for k in cached:
+        assert torch.allclose(cached[k], uncached[k], atol=1e-5), k
+
+
 def test_sample_unnormalises_with_the_stats():
     cfg = _cfg()
     stats = unit_stats(cfg)

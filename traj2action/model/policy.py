@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from traj2action import constants as C
-from traj2action.model.backbone import mot_forward, stack_experts, stacked_forward
+from traj2action.model.backbone import StackedExperts, mot_forward, stack_experts, stacked_forward
 from traj2action.model.config import ModelConfig
 from traj2action.model.layers import GemmaStack, RMSNorm, SiglipVision, sinusoidal_time_embedding
 from traj2action.model.masks import S_TRAJ, A, P, S, T, attention_mask, block_table, positions
@@ -58,6 +58,7 @@ class Traj2ActionPolicy(nn.Module):
         if self.tokenizer.vocab_size > cfg.vocab_size:
             raise InputError(f"tokenizer has {self.tokenizer.vocab_size} ids but vocab_size={cfg.vocab_size}")
         self.stats = _check_stats(cfg, stats)
+        self._stacked: tuple[tuple, StackedExperts] | None = None  # see _stacked_experts
         self._stat_cache: dict[tuple[str, torch.device], tuple[Tensor, Tensor]] = {}
 
         w_vlm, w_exp = cfg.vlm.width, cfg.expert.width
@@ -103,6 +104,16 @@ class Traj2ActionPolicy(nn.Module):
     def trajectory_stack(self) -> GemmaStack:
         """The trajectory expert's weights (the action expert's own in ``shared_expert``)."""
         return self.action_expert if self.cfg.variant == "shared_expert" else self.trajectory_expert
+
+    def _stacked_experts(self, dtype: torch.dtype) -> StackedExperts:
+        """The experts' weights stacked for the cached denoising step. Stacking copies every expert weight
+        (1.2 GB for pi0), so it is redone only when a weight changed: an optimiser step or a load bumps a
+        tensor's version, a device or dtype move gives new storage."""
+        stacks = self._stacks()[1:]
+        key = (dtype, tuple((w.data_ptr(), w._version) for s in stacks for w in s.parameters()))
+        if self._stacked is None or self._stacked[0] != key:
+            self._stacked = (key, stack_experts(stacks, dtype))
+        return self._stacked[1]
 
     def _stacks(self) -> list[GemmaStack]:
         if self.cfg.has_trajectory_expert:
@@ -349,7 +360,7 @@ class Traj2ActionPolicy(nn.Module):
         _, cache = mot_forward([self.vlm], [prefix], mask[:, :lp, :lp], pos[:, :lp], return_cache=True)
         dev = prefix.device
         dtype = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else prefix.dtype
-        experts = stack_experts(self._stacks()[1:], dtype)
+        experts = self._stacked_experts(dtype)
 
         def step(
             _obs: Mapping, x_act: Tensor, x_traj: Tensor | None, t: Tensor
