@@ -16,18 +16,11 @@ from typing import Any
 
 from traj2action.config import frozen
 
-from .pipeline import DataSpec, RunSpec, ensure_evaluated, ensure_trained, result_row
+from .pipeline import DataSpec, RunSpec, Scale, ensure_evaluated, ensure_trained, result_row
 
 
 @frozen
-class DemoScale:
-    robot_demos: int
-    human_demos: int
-    preset: str
-    steps: int
-    trials: int
-    image_size: int
-    overrides: tuple[str, ...] = ()
+class DemoScale(Scale):
     max_steps: int | None = None  # per trial; None: the task's time limit
 
 

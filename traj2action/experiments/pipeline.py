@@ -21,6 +21,19 @@ DONE = "collected.json"
 
 
 @frozen
+class Scale:
+    """How big a collect -> train -> evaluate run is: demos per embodiment, training preset and steps, trials."""
+
+    robot_demos: int
+    human_demos: int
+    preset: str
+    steps: int
+    trials: int
+    image_size: int
+    overrides: tuple[str, ...] = ()
+
+
+@frozen
 class DataSpec:
     """A simulated demonstration set: who, which task, how many episodes, from which seed."""
 

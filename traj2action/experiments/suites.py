@@ -11,21 +11,13 @@ import dataclasses
 from collections.abc import Callable
 
 from traj2action.config import frozen
+from traj2action.constants import TASKS
 
-from .pipeline import DataSpec, RunSpec
-
-TASK_IDS = ("pwb", "ptt", "srp", "spc")
+from .pipeline import DataSpec, RunSpec, Scale
 
 
 @frozen
-class SuiteScale:
-    robot_demos: int
-    human_demos: int
-    preset: str
-    steps: int
-    trials: int
-    image_size: int
-    overrides: tuple[str, ...] = ()
+class SuiteScale(Scale):
     image_preset: str = "sim"  # the image-based PWB pair kept beside the state-based suite
     image_steps: int = 1000  # with the preset's schedule (decay over 3,000 steps)
 
@@ -80,7 +72,7 @@ def suite_main(scale: SuiteScale) -> list[RunSpec]:
     """Baseline / +trajectory expert (robot only) / +trajectory expert + human / naive co-training, per task,
     the same robot data for every variant."""
     runs = []
-    for task in TASK_IDS:
+    for task in TASKS:
         robot = [_data(task, "robot", scale.robot_demos, scale)]
         human = [_data(task, "human", scale.human_demos, scale)]
         runs += [
