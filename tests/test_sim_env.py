@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from traj2action.constants import ENVIRONMENT_STATE, IMAGE_EGO, IMAGE_LEFT, STATE, TRAJECTORY_STATE
+from traj2action.geometry import pose_delta
 from traj2action.sim import TASKS, eval_configs, make_env
+from traj2action.sim.experts import make_expert
 from traj2action.sim.hand import INDEX_TIP, THUMB_TIP, endpoint, keypoints_local
 from traj2action.sim.robot import gripper_hysteresis
 
@@ -63,8 +65,31 @@ def test_robot_moves_by_the_commanded_delta():
     for _ in range(30):
         obs, *_ = env.step(np.array([0.003, 0.0, 0.0, 0, 0, 0, -1.0]))
     moved = obs[STATE][:3] - start
-    assert 0.08 < moved[0] < 0.095  # 30 x 3 mm, minus a little servo lag
-    assert np.abs(moved[1:]).max() < 0.005
+    assert abs(moved[0] - 0.09) < 0.001  # 30 x 3 mm: the servo closes each period's error
+    assert np.abs(moved[1:]).max() < 0.001
+
+
+def test_recorded_actions_replay_the_demonstration():
+    """The dataset's action (the achieved pose delta) is what the controller executes: replaying a
+    scripted PWB demo's recorded actions open loop stays within 2 mm of it and succeeds too."""
+    env = make_env("pwb", image_size=16, render=False)
+    env.reset(seed=3)
+    expert = make_expert(env, np.random.default_rng(3))
+    states, grips, info = [env.observe(render=False)[STATE]], [], {}
+    while not info.get("success"):
+        a = expert.act()
+        obs, _, terminated, truncated, info = env.step(a)
+        states.append(obs[STATE])
+        grips.append(a[6])
+        assert not (truncated or (terminated and not info["success"])), "the scripted demo failed"
+    env.reset(seed=3)
+    replayed = [env.observe(render=False)[STATE]]
+    for s0, s1, grip in zip(states[:-1], states[1:], grips, strict=True):
+        obs, _, _, _, info = env.step(np.array([*pose_delta(s0[:3], s0[3:7], s1[:3], s1[3:7]), grip]))
+        replayed.append(obs[STATE])
+    err = np.linalg.norm(np.array(replayed)[:, :3] - np.array(states)[:, :3], axis=1)
+    assert err.max() < 0.002
+    assert info["success"]
 
 
 @pytest.mark.parametrize("task", TASKS)

@@ -71,12 +71,12 @@ class RunSpec:
 
 def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Path:
     """The dataset of ``spec`` under ``data_root``, collected unless a finished copy is there."""
-    from traj2action.sim.collection import collect
+    from traj2action.sim.collection import SIM_VERSION, collect
 
     out = Path(data_root) / spec.name
-    if (out / DONE).is_file():
+    if (out / DONE).is_file() and json.loads((out / DONE).read_text()).get("sim_version") == SIM_VERSION:
         return out
-    if out.exists():  # an interrupted collection: start it again
+    if out.exists():  # an interrupted collection, or one by an older simulation: start it again
         shutil.rmtree(out)
     t0 = time.monotonic()
     kwargs: dict[str, Any] = {"tray": spec.tray} if spec.tray else {}
@@ -90,7 +90,8 @@ def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Pa
         progress=progress,
         **kwargs,
     )
-    (out / DONE).write_text(json.dumps({**to_dict(spec), "wall_s": time.monotonic() - t0}, indent=2) + "\n")
+    done = {**to_dict(spec), "sim_version": SIM_VERSION, "wall_s": time.monotonic() - t0}
+    (out / DONE).write_text(json.dumps(done, indent=2) + "\n")
     return out
 
 

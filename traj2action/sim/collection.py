@@ -35,6 +35,9 @@ KEYPOINTS_2D_PREFIX = "observation.hand.keypoints_2d."
 CAMERAS_META = "meta/cameras.json"
 # Modelled reset effort per episode (s): a fixed part (robot: drive the arm back with the SpaceMouse) and
 # a part per object the demonstration moved, which someone has to put back.
+# Bumped whenever the simulation records different demonstrations for the same seed; the experiment
+# pipeline recollects datasets of an older version (2: the servo closes each period's pose error).
+SIM_VERSION = 2
 RESET_BASE_S = {"robot": 8.0, "human": 0.6}
 RESET_PER_OBJECT_S = {"robot": 6.0, "human": 1.5}
 

@@ -193,8 +193,10 @@ class SimEnv(gym.Env):
         if self.embodiment == "robot":
             self.agent.apply(a, dt)
             for _ in range(self.substeps):
+                self.agent.servo(self.model.opt.timestep)
                 mujoco.mj_step(self.model, self.data)
                 self._collect_contacts()
+            mujoco.mj_kinematics(self.model, self.data)  # observe the pose the last step reached
         else:
             self._step_hand(a, dt)
         self.steps += 1
