@@ -43,3 +43,12 @@ def test_small_angles_are_stable():
     v = np.array([1e-10, 0, 0])
     np.testing.assert_allclose(g.axis_angle_to_matrix(v), np.eye(3), atol=1e-9)
     np.testing.assert_allclose(g.quat_to_axis_angle(g.axis_angle_to_quat(v)), v, atol=1e-15)
+
+
+def test_quat_hemisphere_keeps_the_rotation_and_picks_the_sign():
+    ref = np.array([0.5**0.5, 0.5**0.5, 0.0, 0.0])
+    q = np.array([[-0.7, -0.7, 0.1, 0.1], [0.7, 0.7, 0.1, 0.1], [0.0, 0.0, 0.0, 1.0]])
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    out = g.quat_hemisphere(q, ref)
+    assert np.allclose(out[0], -q[0]) and np.allclose(out[1], q[1]) and np.allclose(out[2], q[2])
+    assert np.allclose(g.quat_to_matrix(out), g.quat_to_matrix(q))

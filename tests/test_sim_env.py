@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from traj2action.constants import ENVIRONMENT_STATE, IMAGE_EGO, IMAGE_LEFT, STATE, TRAJECTORY_STATE
+from traj2action.constants import (
+    ENVIRONMENT_STATE,
+    IMAGE_EGO,
+    IMAGE_LEFT,
+    STATE,
+    STATE_QUAT_REFERENCE,
+    TRAJECTORY_STATE,
+)
 from traj2action.geometry import pose_delta
 from traj2action.sim import TASKS, eval_configs, make_env
 from traj2action.sim.experts import make_expert
@@ -90,6 +97,10 @@ def test_recorded_actions_replay_the_demonstration():
     err = np.linalg.norm(np.array(replayed)[:, :3] - np.array(states)[:, :3], axis=1)
     assert err.max() < 0.002
     assert info["success"]
+    # the state quaternion is continuous (no q -> -q flips of the down-pointing gripper, whose w is ~0)
+    quats = np.array(states)[:, 3:7]
+    assert np.abs(np.diff(quats, axis=0)).max() < 0.05
+    assert (quats @ np.array(STATE_QUAT_REFERENCE) > 0).all()
 
 
 @pytest.mark.parametrize("task", TASKS)

@@ -24,6 +24,10 @@ IMAGE_MASK_PREFIX = "observation.image_masks."
 
 # Dimensions.
 STATE_DIM = 8  # xyz (3) + quaternion xyzw (4) + gripper width (1)
+# The state quaternion's sign: the hemisphere of the gripper pointing down (fingers closing along world x),
+# so it is continuous over every pose less than 180 degrees from it. With the usual w >= 0 instead, a
+# down-pointing gripper (w ~ 0) flips between q and -q within an episode, a jump of ~1.4 in the state.
+STATE_QUAT_REFERENCE = (0.5**0.5, 0.5**0.5, 0.0, 0.0)
 TRAJECTORY_DIM = 3  # endpoint xyz
 ACTION_DIM = 7  # dpos (3) + axis-angle drot (3) + gripper command in [-1, 1] (+1 close)
 CHUNK = 50

@@ -52,6 +52,14 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     return out.reshape((*batch, 4))
 
 
+def quat_hemisphere(q: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions with the sign that puts them in ``reference``'s hemisphere (q . ref >= 0):
+    the same rotations, but continuous along any path that stays less than 180 degrees from it."""
+    q = np.asarray(q, dtype=np.float64)
+    sign = np.where((q * np.asarray(reference, dtype=np.float64)).sum(-1, keepdims=True) < 0, -1.0, 1.0)
+    return q * sign
+
+
 def axis_angle_to_matrix(v: np.ndarray) -> np.ndarray:
     """(..., 3) axis-angle vectors (angle = norm) -> (..., 3, 3) rotation matrices (Rodrigues)."""
     v = np.asarray(v, dtype=np.float64)

@@ -22,7 +22,10 @@ from traj2action.model.layers import GemmaStack, RMSNorm, SiglipVision, sinusoid
 from traj2action.model.masks import S_TRAJ, A, P, S, T, attention_mask, block_table, positions
 from traj2action.model.tokenizer import Tokenizer, build_tokenizer, tokenize
 
-STD_EPS = 1e-8
+# Normalisation divides by max(std, STD_FLOOR). Features are in SI units (m, rad, m or rad per step); a
+# dimension that varies less than this is jitter (the quaternion of a down-pointing gripper, the roll of a
+# delta), and scaling it to unit variance would feed the network, and ask it for, amplified noise.
+STD_FLOOR = 1e-3
 
 
 class InputError(ValueError):
@@ -84,11 +87,11 @@ class Traj2ActionPolicy(nn.Module):
     # ----- inputs -------------------------------------------------------------------------------------
 
     def _stat(self, key: str, dev: torch.device) -> tuple[Tensor, Tensor]:
-        """Mean and std + eps as float32 on ``dev``; kept out of the module so a bf16 cast never rounds them."""
+        """Mean and floored std as float32 on ``dev``; kept out of the module so a bf16 cast never rounds them."""
         if (key, dev) not in self._stat_cache:
             entry = self.stats[key]
             mean = torch.tensor(entry["mean"], dtype=torch.float32, device=dev)
-            std = torch.tensor(entry["std"], dtype=torch.float32, device=dev) + STD_EPS
+            std = torch.tensor(entry["std"], dtype=torch.float32, device=dev).clamp(min=STD_FLOOR)
             self._stat_cache[(key, dev)] = (mean, std)
         return self._stat_cache[(key, dev)]
 

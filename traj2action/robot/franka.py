@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from traj2action import constants as C
-from traj2action.geometry import apply_delta
+from traj2action.geometry import apply_delta, quat_hemisphere
 
 from .config import FrankaConfig
 from .interfaces import Camera, RobotError, require
@@ -87,6 +87,7 @@ class FrankaRobot:
 
     def observe(self, render: bool = True) -> dict[str, Any]:
         pos, quat = self._pose()
+        quat = quat_hemisphere(quat, C.STATE_QUAT_REFERENCE)
         width = float(self._call("read gripper", lambda: self.gripper.width))
         obs: dict[str, Any] = {
             C.STATE: np.concatenate([pos, quat, [width]]).astype(np.float32),

@@ -36,8 +36,9 @@ CAMERAS_META = "meta/cameras.json"
 # Modelled reset effort per episode (s): a fixed part (robot: drive the arm back with the SpaceMouse) and
 # a part per object the demonstration moved, which someone has to put back.
 # Bumped whenever the simulation records different demonstrations for the same seed; the experiment
-# pipeline recollects datasets of an older version (2: the servo closes each period's pose error).
-SIM_VERSION = 2
+# pipeline recollects datasets of an older version (2: the servo closes each period's pose error; 3: the
+# state quaternion keeps the sign of constants.STATE_QUAT_REFERENCE's hemisphere).
+SIM_VERSION = 3
 RESET_BASE_S = {"robot": 8.0, "human": 0.6}
 RESET_PER_OBJECT_S = {"robot": 6.0, "human": 1.5}
 

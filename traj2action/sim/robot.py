@@ -13,8 +13,14 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from traj2action.constants import GRIPPER_CLOSE_ABOVE, GRIPPER_OPEN_BELOW
-from traj2action.geometry import apply_delta, matrix_to_axis_angle, matrix_to_quat, quat_to_matrix
+from traj2action.constants import GRIPPER_CLOSE_ABOVE, GRIPPER_OPEN_BELOW, STATE_QUAT_REFERENCE
+from traj2action.geometry import (
+    apply_delta,
+    matrix_to_axis_angle,
+    matrix_to_quat,
+    quat_hemisphere,
+    quat_to_matrix,
+)
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("finger_joint1", "finger_joint2")
@@ -72,6 +78,7 @@ class Panda:
     def state(self) -> np.ndarray:
         """(8,) [xyz, quat xyzw, gripper width m]."""
         pos, quat = self.tcp_pose()
+        quat = quat_hemisphere(quat, STATE_QUAT_REFERENCE)
         return np.concatenate([pos, quat, [self.gripper_width()]]).astype(np.float32)
 
     # -- kinematics ----------------------------------------------------------------------------------
