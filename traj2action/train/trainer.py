@@ -49,6 +49,16 @@ class _Loss(nn.Module):
         return self.policy.compute_loss(batch)
 
 
+def _attention_kernels(device: torch.device) -> contextlib.AbstractContextManager:
+    """On CPU, attention through plain matmuls: the fused CPU kernel's backward with a mask took 40% of a
+    ``sim-state`` training step (one thread, bf16), the math path trains 15-18% faster overall."""
+    if device.type != "cpu":
+        return contextlib.nullcontext()
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    return sdpa_kernel(SDPBackend.MATH)
+
+
 def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
@@ -259,7 +269,11 @@ def train(
         for micro in range(cfg.grad_accum):
             batch = _to_device(next(it), accelerator.device)
             sync = micro == cfg.grad_accum - 1
-            with accelerator.no_sync(model) if not sync else contextlib.nullcontext(), accelerator.autocast():
+            with (
+                accelerator.no_sync(model) if not sync else contextlib.nullcontext(),
+                accelerator.autocast(),
+                _attention_kernels(accelerator.device),
+            ):
                 losses = model(batch)
             accelerator.backward(losses["loss"] / cfg.grad_accum)
             for k in sums:
