@@ -53,3 +53,19 @@ def test_tiny_zero_shot_suite_end_to_end(tmp_path):
     assert "zs_traj_human" in md.read_text()
     again = run_suite("zero-shot", tmp_path / "out", "tiny", results_md=md, progress=False)
     assert again["wall_s"] < result["wall_s"]  # finished runs are skipped
+
+
+def test_a_run_dir_of_another_command_is_refused_not_reused(tmp_path):
+    import dataclasses
+
+    import pytest
+
+    from traj2action.experiments.pipeline import ensure_trained
+    from traj2action.experiments.suites import suite_runs
+
+    spec = suite_runs("zero-shot", "tiny")[0]
+    run = ensure_trained(tmp_path / "runs", tmp_path / "data", spec, progress=False)
+    assert ensure_trained(tmp_path / "runs", tmp_path / "data", spec, progress=False) == run
+    longer = dataclasses.replace(spec, steps=spec.steps + 2)
+    with pytest.raises(RuntimeError, match="another command"):
+        ensure_trained(tmp_path / "runs", tmp_path / "data", longer, progress=False)

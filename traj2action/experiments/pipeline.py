@@ -121,9 +121,16 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
     human = [ensure_dataset(data_root, d, progress) for d in spec.human]
     out = Path(runs_root) / spec.name
     info = out / "run.json"
-    if info.is_file() and json.loads(info.read_text()).get("status") == "finished":
-        return out
     cmd = train_command(spec, robot, human, out)
+    if info.is_file():
+        saved = json.loads(info.read_text())
+        if saved.get("command") != shlex.join(cmd):
+            raise RuntimeError(
+                f"{out} holds a run of another command ({saved.get('command')!r}, now {shlex.join(cmd)!r}); "
+                "move it away or pass another --out"
+            )
+        if saved.get("status") == "finished":
+            return out
     args = argparse.Namespace(
         preset=spec.preset,
         variant=spec.variant,
