@@ -14,6 +14,7 @@ from traj2action.model import (
     VARIANTS,
     CheckpointError,
     InputError,
+    backbone,
     build_policy,
     load_pretrained,
     save_pretrained,
@@ -191,6 +192,27 @@ def test_stacked_expert_weights_are_reused_until_a_weight_changes():
     assert not torch.allclose(cached["trajectory"], before["trajectory"])
     for k in cached:
         assert torch.allclose(cached[k], uncached[k], atol=1e-5), k
+
+
+@pytest.mark.parametrize("dtype", [None, torch.bfloat16])
+def test_prepared_expert_weights_match_plain_linears_and_follow_new_observations(monkeypatch, dtype):
+    """The oneDNN-packed projections (CPU) agree with plain ``F.linear`` ones, and a second observation
+    is sampled from its own prefix, not the previous chunk's."""
+    policy, cfg = _policy("traj2action")
+    policy.eval()
+    obs, other = synthetic_batch(cfg, 2), synthetic_batch(cfg, 2, seed=1, task="open the drawer")
+    first = policy.sample(obs, noise=_noise(cfg, 2), autocast_dtype=dtype)
+    packed = policy.sample(other, noise=_noise(cfg, 2), autocast_dtype=dtype)
+    uncached = policy.sample(other, noise=_noise(cfg, 2), autocast_dtype=dtype, use_cache=False)
+    monkeypatch.setattr(backbone, "_packs", lambda device, dtype: False)
+    policy._stacked = None
+    plain = policy.sample(other, noise=_noise(cfg, 2), autocast_dtype=dtype)
+    assert not any(p.packed for p in policy._stacked[1].qkv[0])
+    atol = 1e-5 if dtype is None else 5e-3  # bf16: the fused GELU rounds once instead of twice
+    for k in packed:
+        assert (packed[k] - first[k]).abs().max() > 10 * atol, k
+        assert torch.allclose(packed[k], plain[k], atol=atol), k
+        assert torch.allclose(packed[k], uncached[k], atol=atol), k
 
 
 def test_sample_unnormalises_with_the_stats():

@@ -71,49 +71,87 @@ def mot_forward(
     return [s.norm(x) for s, x in zip(stacks, xs, strict=True)], (cache if return_cache else None)
 
 
+def _packs(device: torch.device, dtype: torch.dtype) -> bool:
+    """Whether expert weights go into oneDNN's blocked layout: on CPU, for fp32, and for bf16 where oneDNN
+    reports bf16 support."""
+    if device.type != "cpu" or not torch.backends.mkldnn.is_available():
+        return False
+    return dtype == torch.float32 or (
+        dtype == torch.bfloat16 and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    )
+
+
+class ExpertLinear:
+    """One bias-free expert projection (N, in) -> (N, out) for the cached denoising step.
+
+    On CPU the weight is reordered once into oneDNN's blocked layout: ``F.linear`` reorders it on every
+    call, which at the 51 rows of a denoising step costs about a third of the matmul; the GELU or product
+    that follows then runs on the matmul's float32 accumulator. Elsewhere it is a plain ``F.linear``.
+    """
+
+    def __init__(self, w: Tensor, dtype: torch.dtype):  # w: (out, in), nn.Linear layout
+        w = w.detach().to(dtype)
+        self.packed = _packs(w.device, dtype)
+        self.weight = torch.ops.mkldnn._reorder_linear_weight(w) if self.packed else w
+
+    def __call__(self, x: Tensor) -> Tensor:
+        if self.packed:
+            return torch.ops.mkldnn._linear_pointwise(x, self.weight, None, "none", [], "")
+        return F.linear(x, self.weight)
+
+    def gelu(self, x: Tensor, approximate: str) -> Tensor:
+        """``F.gelu(self(x), approximate=approximate)``."""
+        if self.packed:
+            return torch.ops.mkldnn._linear_pointwise(x, self.weight, None, "gelu", [], approximate)
+        return F.gelu(F.linear(x, self.weight), approximate=approximate)
+
+    def mul(self, x: Tensor, other: Tensor) -> Tensor:
+        """``self(x) * other``, other: (N, out)."""
+        if self.packed:
+            return torch.ops.mkldnn._linear_pointwise.binary(x, other, self.weight, None, "mul")
+        return F.linear(x, self.weight) * other
+
+
 @dataclass(frozen=True)
 class StackedExperts:
-    """The layers of k same-shaped expert stacks, stacked on a leading dim (one matmul serves all k).
+    """The layers of k same-shaped experts for the cached denoising step, whose activations run stacked.
 
-    Built once per ``sample`` call in the compute dtype, so each denoising step costs one kernel per
-    projection for both experts. Norm weights are stored as ``1 + w`` with shape (k, 1, 1, W).
+    Built in the compute dtype and kept across ``sample`` calls until a weight changes. Projections are
+    indexed [layer][expert]; the MLP's gate and up halves are apart so the GELU and the product ride on
+    their matmuls. Norm weights are stored as ``1 + w`` with shape (k, 1, W).
     """
 
     in_norm: list[Tensor]
-    qkv: list[Tensor]  # (k, (H + 2 KV) D, W), nn.Linear layout
-    o: list[Tensor]  # (k, W, H D)
+    qkv: list[list[ExpertLinear]]  # W -> (H + 2 KV) D
+    o: list[list[ExpertLinear]]  # H D -> W
     post_norm: list[Tensor]
-    gate_up: list[Tensor]  # (k, 2 M, W)
-    down: list[Tensor]  # (k, W, M)
+    gate: list[list[ExpertLinear]]  # W -> M
+    up: list[list[ExpertLinear]]  # W -> M
+    down: list[list[ExpertLinear]]  # M -> W
     final_norm: Tensor
+    dtype: torch.dtype
 
 
 def stack_experts(stacks: list[GemmaStack], dtype: torch.dtype) -> StackedExperts:
     def norm(ws: list[Tensor]) -> Tensor:
-        return (1.0 + torch.stack(ws).float())[:, None, None, :]
+        return (1.0 + torch.stack(ws).float())[:, None, :]
 
-    def mat(ws: list[Tensor]) -> Tensor:
-        # (k, out, in), used as .mT: a plain stack copies at memory speed; one expert is only a view.
-        return (ws[0][None] if len(ws) == 1 else torch.stack(ws)).to(dtype)
+    def lin(ws: list[Tensor]) -> list[ExpertLinear]:
+        return [ExpertLinear(w, dtype) for w in ws]
 
     layers = [[s.layers[i] for s in stacks] for i in range(stacks[0].cfg.depth)]
+    m = stacks[0].cfg.mlp_dim
     return StackedExperts(
         in_norm=[norm([x.input_layernorm.weight for x in ls]) for ls in layers],
-        qkv=[mat([x.qkv_proj.weight for x in ls]) for ls in layers],
-        o=[mat([x.o_proj.weight for x in ls]) for ls in layers],
+        qkv=[lin([x.qkv_proj.weight for x in ls]) for ls in layers],
+        o=[lin([x.o_proj.weight for x in ls]) for ls in layers],
         post_norm=[norm([x.post_attention_layernorm.weight for x in ls]) for ls in layers],
-        gate_up=[mat([x.mlp.gate_up_proj.weight for x in ls]) for ls in layers],
-        down=[mat([x.mlp.down_proj.weight for x in ls]) for ls in layers],
+        gate=[lin([x.mlp.gate_up_proj.weight[:m] for x in ls]) for ls in layers],
+        up=[lin([x.mlp.gate_up_proj.weight[m:] for x in ls]) for ls in layers],
+        down=[lin([x.mlp.down_proj.weight for x in ls]) for ls in layers],
         final_norm=norm([s.norm.weight for s in stacks]),
+        dtype=dtype,
     )
-
-
-def _bmm(x: Tensor, w: Tensor) -> Tensor:
-    """(k, N, in) x (k, out, in) -> (k, N, out). One expert goes through F.linear: on CPU a batch-1
-    matmul against a transposed weight falls to a kernel ~25x slower than the linear one."""
-    if w.shape[0] == 1:
-        return F.linear(x[0], w[0])[None]
-    return torch.matmul(x, w.mT)
 
 
 def _rms(x: Tensor, scale: Tensor, dtype: torch.dtype) -> Tensor:
@@ -126,28 +164,27 @@ def stacked_forward(
     """``mot_forward`` for k equally long expert blocks attending a cached prefix.
 
     x: (k, B, L, W), the blocks in sequence order; mask: (B, k L, L_past + k L); positions: (B, k L).
-    Returns (k, B, L, W) after the final norms.
+    Norms and residuals run on all k blocks at once, projections per expert (no stacked copies of their
+    outputs). Returns (k, B, L, W) after the final norms.
     """
     k, b, n, w = x.shape
     heads = (cfg.num_heads, cfg.num_kv_heads, cfg.num_kv_heads)
-    dtype = st.qkv[0].dtype
-    cos, sin = rope_tables(positions, cfg.head_dim)
+    dtype = st.dtype
+    cos, sin = (t.to(dtype) for t in rope_tables(positions, cfg.head_dim))
     attn_bias = additive_mask(mask, dtype)
-    x = x.to(dtype)
+    x = x.to(dtype, copy=True).view(k, b * n, w)  # updated in place below
     for i in range(cfg.depth):
-        qkv = _bmm(_rms(x, st.in_norm[i], dtype).view(k, b * n, w), st.qkv[i])
-        qkv = (
-            qkv.view(k, b, n, sum(heads), cfg.head_dim)
-            .permute(1, 3, 0, 2, 4)
-            .reshape(b, sum(heads), k * n, -1)
-        )
-        q, kk, v = qkv.split(heads, dim=1)
+        h = _rms(x, st.in_norm[i], dtype)  # (k, B L, W)
+        qkv = torch.cat([p(h[j]).view(b, n, sum(heads), -1) for j, p in enumerate(st.qkv[i])], dim=1)
+        q, kk, v = qkv.transpose(1, 2).split(heads, dim=1)  # (B, heads, kL, D)
         q, kk = rope(q, cos, sin), rope(kk, cos, sin)
         kk = torch.cat([past[i][0].to(dtype), kk], dim=2)
         v = torch.cat([past[i][1].to(dtype), v], dim=2)
         a = F.scaled_dot_product_attention(q, kk, v, attn_mask=attn_bias, enable_gqa=True)  # (B, H, kL, D)
-        a = a.view(b, cfg.num_heads, k, n, cfg.head_dim).permute(2, 0, 3, 1, 4).reshape(k, b * n, -1)
-        x = x + _bmm(a, st.o[i]).view(k, b, n, w)
-        gate, up = _bmm(_rms(x, st.post_norm[i], dtype).view(k, b * n, w), st.gate_up[i]).chunk(2, dim=-1)
-        x = x + _bmm(F.gelu(gate, approximate=cfg.gelu_approximate) * up, st.down[i]).view(k, b, n, w)
-    return _rms(x, st.final_norm, dtype)
+        a = a.transpose(1, 2).reshape(b, k, n, -1)  # (B, k, L, H D)
+        for j, p in enumerate(st.o[i]):
+            x[j] += p(a[:, j].reshape(b * n, -1))
+        h = _rms(x, st.post_norm[i], dtype)
+        for j in range(k):
+            x[j] += st.down[i][j](st.up[i][j].mul(h[j], st.gate[i][j].gelu(h[j], cfg.gelu_approximate)))
+    return _rms(x, st.final_norm, dtype).view(k, b, n, w)

@@ -109,9 +109,10 @@ class Traj2ActionPolicy(nn.Module):
         return self.action_expert if self.cfg.variant == "shared_expert" else self.trajectory_expert
 
     def _stacked_experts(self, dtype: torch.dtype) -> StackedExperts:
-        """The experts' weights stacked for the cached denoising step. Stacking copies every expert weight
-        (1.2 GB for pi0), so it is redone only when a weight changed: an optimiser step or a load bumps a
-        tensor's version, a device or dtype move gives new storage."""
+        """The experts' weights prepared for the cached denoising step. On CPU that copies every expert
+        weight into oneDNN's layout (0.6 GB per pi0 expert in bf16), so it is redone only when a weight
+        changed: an optimiser step or a load bumps a tensor's version, a device or dtype move gives new
+        storage."""
         stacks = self._stacks()[1:]
         key = (dtype, tuple((w.data_ptr(), w._version) for s in stacks for w in s.parameters()))
         if self._stacked is None or self._stacked[0] != key:
@@ -353,7 +354,7 @@ class Traj2ActionPolicy(nn.Module):
         """Run the prefix once; return a ``velocity``-like step over the expert blocks only.
 
         The step attends the prefix's cached keys/values and runs the expert blocks (each 1 + H tokens)
-        stacked, one batched matmul per projection for both experts.
+        stacked for norms and residuals, with one prepared matmul per projection and expert.
         """
         state, traj_state = self._states(observation)
         prefix, prefix_valid = self.embed_prefix(observation)
