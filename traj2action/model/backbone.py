@@ -73,8 +73,12 @@ def mot_forward(
 
 def _packs(device: torch.device, dtype: torch.dtype) -> bool:
     """Whether expert weights go into oneDNN's blocked layout: on CPU, for fp32, and for bf16 where oneDNN
-    reports bf16 support."""
+    reports bf16 support. The ops are torch's private oneDNN ones (those its compiler emits; checked with the
+    pinned torch); a torch without them gets plain ``F.linear``."""
+    ops = ("_reorder_linear_weight", "_linear_pointwise", "_is_mkldnn_bf16_supported")
     if device.type != "cpu" or not torch.backends.mkldnn.is_available():
+        return False
+    if not all(hasattr(torch.ops.mkldnn, op) for op in ops):
         return False
     return dtype == torch.float32 or (
         dtype == torch.bfloat16 and torch.ops.mkldnn._is_mkldnn_bf16_supported()
