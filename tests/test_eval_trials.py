@@ -137,3 +137,28 @@ def test_scripted_sim_expert_success_is_reproduced_through_the_loop():
     known = [direct(k) for k in configs]
     assert any(known)
     assert [r["success"] for r in rows] == known
+
+
+def test_the_policy_sees_each_trials_own_prompt_not_the_task_name():
+    """PTT's prompt names the trial's tray; the policy must get that text, as in training, not "ptt"."""
+    from traj2action.eval.evaluate import make_sim_robot
+    from traj2action.sim import eval_configs, get_task
+
+    seen = []
+
+    def policy(obs):
+        seen.append(obs[C.TASK])
+        return {C.ACTION: np.tile([0, 0, 0, 0, 0, 0, -1.0], (H, 1))}
+
+    configs = eval_configs("ptt")
+    ks = [next(k for k, c in enumerate(configs) if c.tray == tray) for tray in ("yellow", "blue")]
+    robot = make_sim_robot("ptt", 16, 30.0)
+    robot.connect()
+    try:
+        cfg = EvalConfig(configs=tuple(ks), max_steps=2, execute_steps=H, videos=0)
+        run_trials(robot, policy, "ptt", "success_rate", cfg, progress=False, policy_images=False)
+    finally:
+        robot.disconnect()
+    task = get_task("ptt")
+    assert seen == [task.text(configs[k]) for k in ks]
+    assert "yellow" in seen[0] and "blue" in seen[1]

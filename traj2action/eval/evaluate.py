@@ -114,7 +114,9 @@ def run_trials(
         robot.reset(**reset_options(k))
         target = TrialRobot(robot, policy_images, cfg.video_camera if n < cfg.videos else None)
         t0 = time.monotonic()
-        record = run_episode(target, policy_fn, loop, task=task)
+        # No task override: the robot's observation carries the trial's own prompt (PTT's depends on the
+        # tray), which is what the policy was trained on; ``task`` is only the env's name.
+        record = run_episode(target, policy_fn, loop)
         if target.frames:
             videos[k] = target.frames
         row = {"config_index": k, **record.summary(), "wall_s": time.monotonic() - t0}
