@@ -37,8 +37,9 @@ CAMERAS_META = "meta/cameras.json"
 # a part per object the demonstration moved, which someone has to put back.
 # Bumped whenever the simulation records different demonstrations for the same seed; the experiment
 # pipeline recollects datasets of an older version (2: the servo closes each period's pose error; 3: the
-# state quaternion keeps the sign of constants.STATE_QUAT_REFERENCE's hemisphere).
-SIM_VERSION = 3
+# state quaternion keeps the sign of constants.STATE_QUAT_REFERENCE's hemisphere; 4: environment-state
+# positions are relative to the endpoint).
+SIM_VERSION = 4
 RESET_BASE_S = {"robot": 8.0, "human": 0.6}
 RESET_PER_OBJECT_S = {"robot": 6.0, "human": 1.5}
 
@@ -118,9 +119,12 @@ def _human_rows(frames: list[dict], cameras: dict) -> list[dict]:
 
 def _reset_time(env: SimEnv, frames: list[dict]) -> float:
     """Modelled time to put the scene back: base + per displaced object."""
-    first, last = frames[0][ENVIRONMENT_STATE], frames[-1][ENVIRONMENT_STATE]
+
+    def position(frame: dict, i: int) -> np.ndarray:  # environment-state positions are endpoint-relative
+        return frame[ENVIRONMENT_STATE][7 * i : 7 * i + 3] + frame[TRAJECTORY_STATE]
+
     moved = sum(
-        np.linalg.norm(last[7 * i : 7 * i + 3] - first[7 * i : 7 * i + 3]) > 0.01
+        np.linalg.norm(position(frames[-1], i) - position(frames[0], i)) > 0.01
         for i, name in enumerate(env.task.bodies)
         if name in env.task.free_bodies
     )

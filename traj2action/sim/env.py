@@ -223,9 +223,12 @@ class SimEnv(gym.Env):
         return obs
 
     def environment_state(self) -> np.ndarray:
-        """(7 * bodies,) [pos (3), quat xyzw (4)] per task body, in ``task.bodies`` order."""
+        """(7 * bodies,) [pos (3) relative to the agent's endpoint, quat xyzw (4)] per task body, in
+        ``task.bodies`` order. Relative positions are what a state policy must act on; with absolute ones
+        the from-scratch PWB baseline scored 0/50, with relative ones 15/20 (docs/results.md)."""
+        endpoint = self.agent.state()[:3].astype(np.float64)
         return np.concatenate(
-            [np.concatenate([self.body_pos(n), self.body_quat(n)]) for n in self.task.bodies]
+            [np.concatenate([self.body_pos(n) - endpoint, self.body_quat(n)]) for n in self.task.bodies]
         ).astype(np.float32)
 
     def render_camera(self, camera: str, size: int | None = None) -> np.ndarray:
