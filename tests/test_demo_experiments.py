@@ -69,3 +69,6 @@ def test_a_run_dir_of_another_command_is_refused_not_reused(tmp_path):
     longer = dataclasses.replace(spec, steps=spec.steps + 2)
     with pytest.raises(RuntimeError, match="another command"):
         ensure_trained(tmp_path / "runs", tmp_path / "data", longer, progress=False)
+    (run / "sim_version.json").write_text('{"sim_version": 1}')  # trained on an older simulation's data
+    with pytest.raises(RuntimeError, match="simulation version 1"):
+        ensure_trained(tmp_path / "runs", tmp_path / "data", spec, progress=False)

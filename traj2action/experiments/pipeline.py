@@ -114,6 +114,7 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
     import shlex
 
     from traj2action.cli.train import build_config
+    from traj2action.sim.collection import SIM_VERSION
     from traj2action.train.data import build_training_data, fit_environment_state_dim
     from traj2action.train.trainer import train
 
@@ -122,6 +123,8 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
     out = Path(runs_root) / spec.name
     info = out / "run.json"
     cmd = train_command(spec, robot, human, out)
+    marker = out / "sim_version.json"  # the simulation that made the run's data (datasets are recollected
+    # in place when it changes, so the command alone cannot tell)
     if info.is_file():
         saved = json.loads(info.read_text())
         if saved.get("command") != shlex.join(cmd):
@@ -130,6 +133,12 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
                 "move it away or pass another --out"
             )
         if saved.get("status") == "finished":
+            made_by = json.loads(marker.read_text())["sim_version"] if marker.is_file() else None
+            if made_by != SIM_VERSION:
+                raise RuntimeError(
+                    f"{out} was trained on data of simulation version {made_by} (now {SIM_VERSION}); "
+                    "move it away or pass another --out"
+                )
             return out
     args = argparse.Namespace(
         preset=spec.preset,
@@ -141,6 +150,7 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
     cfg = fit_environment_state_dim(build_config(args), robot)
     data = build_training_data(cfg, robot, human)
     train(cfg, out, data, command=shlex.join(cmd), progress=progress)
+    marker.write_text(json.dumps({"sim_version": SIM_VERSION}) + "\n")
     return out
 
 
