@@ -29,6 +29,30 @@ def test_suite_definitions():
         suite_runs("ablation", "cpu")
 
 
+def test_shared_runs_are_mains_runs_with_the_same_command(tmp_path):
+    from traj2action.experiments.pipeline import train_command
+
+    main = {s.name: s for s in suite_runs("main", "cpu")}
+    shared = [s for name in SUITES for s in suite_runs(name, "cpu") if s.shared_with]
+    assert {s.name for s in shared} == {"ptt_baseline", "ptt_traj_robot", "ptt_traj_human"}
+    for s in shared:
+        assert s.shared_with == "main"
+        assert train_command(s, [], [], tmp_path) == train_command(main[s.name], [], [], tmp_path)
+        assert s.eval_task == main[s.name].eval_task and s.trials == main[s.name].trials
+
+
+def test_a_shared_run_is_trained_once_in_mains_folder(tmp_path):
+    out = tmp_path / "out"
+    first = run_suite("scaling", out, "tiny", only=["ptt_traj_robot"], progress=False)
+    run = out / "main" / "runs" / "ptt_traj_robot"
+    assert (run / "run.json").is_file() and not (out / "scaling" / "runs").exists()
+    stamp = (run / "run.json").stat().st_mtime_ns
+    again = run_suite("main", out, "tiny", only=["ptt_traj_robot"], progress=False)
+    assert (run / "run.json").stat().st_mtime_ns == stamp  # main found it finished: not retrained
+    assert again["rows"][0]["score"] == first["rows"][0]["score"]
+    assert first["rows"][0]["human_demos"] == 0 and first["rows"][0]["label"] == "human_0"
+
+
 def test_results_md_sections_are_replaced_not_duplicated(tmp_path):
     md = tmp_path / "results.md"
     update_results_md(md, "main", "## main\nold")

@@ -67,6 +67,9 @@ class RunSpec:
     seed: int = 0
     overrides: tuple[str, ...] = ()
     trials: int = 50
+    # The experiment that owns this run when several share it (e.g. scaling's 0-human point is main's
+    # robot-only run): it is trained and evaluated once, in that experiment's runs folder.
+    shared_with: str = ""
 
 
 def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Path:

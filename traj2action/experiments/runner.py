@@ -145,7 +145,8 @@ def run_suite(
     rows = []
     for i, spec in enumerate(specs, 1):
         print(f"[experiment {suite}] {i}/{len(specs)} {spec.name}", file=sys.stderr)
-        run = ensure_trained(out / "runs", Path(out).parent / "data", spec, progress=progress)
+        runs = out.parent / spec.shared_with / "runs" if spec.shared_with else out / "runs"
+        run = ensure_trained(runs, out.parent / "data", spec, progress=progress)
         report = ensure_evaluated(run, spec, progress=progress)
         row = result_row(run, spec, report)
         row["paper"] = paper_figure(suite, row, paper)
@@ -154,6 +155,7 @@ def run_suite(
         rows.append(row)
     result = {"suite": suite, "scale": scale, "scale_settings": SCALES[scale].__dict__, "rows": rows}
     result["wall_s"] = time.monotonic() - t0
+    out.mkdir(parents=True, exist_ok=True)  # a suite of shared runs only has nothing of its own yet
     (out / "results.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
     table = markdown_table(suite, rows)
     (out / "table.md").write_text(table + "\n")

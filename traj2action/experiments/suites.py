@@ -97,11 +97,18 @@ def suite_main(scale: SuiteScale) -> list[RunSpec]:
     return runs
 
 
+def _from_main(scale: SuiteScale, name: str, **fields) -> RunSpec:
+    """``main``'s run ``name`` under another suite's label and tags: the same command, so it is trained and
+    evaluated once, in ``main``'s folder, and both tables quote the same result."""
+    spec = next(s for s in suite_main(scale) if s.name == name)
+    return dataclasses.replace(spec, shared_with="main", **fields)
+
+
 def suite_scaling(scale: SuiteScale) -> list[RunSpec]:
-    """PTT success as human demos grow from 0 to all, at fixed robot data."""
+    """PTT success as human demos grow from 0 to all, at fixed robot data (both ends are ``main``'s runs)."""
     robot = [_data("ptt", "robot", scale.robot_demos, scale)]
-    runs = [_run(scale, "ptt_human_0", "human_0", "traj2action", "ptt", robot, tags=(("human_demos", 0),))]
-    for n in sorted({max(1, round(scale.human_demos * frac)) for frac in (0.25, 0.5, 1.0)}):
+    runs = [_from_main(scale, "ptt_traj_robot", label="human_0", tags=(("human_demos", 0),))]
+    for n in sorted({max(1, round(scale.human_demos * frac)) for frac in (0.25, 0.5)} - {scale.human_demos}):
         human = [_data("ptt", "human", n, scale)]
         runs.append(
             _run(
@@ -115,18 +122,20 @@ def suite_scaling(scale: SuiteScale) -> list[RunSpec]:
                 tags=(("human_demos", n),),
             )
         )
+    n = scale.human_demos
+    runs.append(_from_main(scale, "ptt_traj_human", label=f"human_{n}", tags=(("human_demos", n),)))
     return runs
 
 
 def suite_substitution(scale: SuiteScale) -> list[RunSpec]:
-    """Fewer robot demos plus human demos against robot-only; collection minutes come from the datasets."""
-    full = [_data("ptt", "robot", scale.robot_demos, scale)]
+    """Fewer robot demos plus human demos against robot-only; collection minutes come from the datasets.
+    The robot-only rows are ``main``'s PTT runs."""
     fewer = [
         _data("ptt", "robot", max(1, round(scale.robot_demos * 270 / 408)), scale)
     ]  # the paper's 270/408
     runs = [
-        _run(scale, "sub_full_baseline", "baseline", "baseline", "ptt", full),
-        _run(scale, "sub_full_traj", "traj_expert", "traj2action", "ptt", full),
+        _from_main(scale, "ptt_baseline", label="baseline"),
+        _from_main(scale, "ptt_traj_robot", label="traj_expert"),
     ]
     for n in sorted(
         {max(1, round(scale.human_demos * frac)) for frac in (120 / 635, 240 / 635, 1.0)}
@@ -137,12 +146,20 @@ def suite_substitution(scale: SuiteScale) -> list[RunSpec]:
 
 
 def suite_fps(scale: SuiteScale) -> list[RunSpec]:
-    """The grid of human vs robot trajectory sampling fps (the datasets record at 30 fps)."""
+    """The grid of human vs robot trajectory sampling fps (the datasets record at 30 fps). The training
+    default (human 30, robot 10: the paper's best) is ``main``'s PTT run with human data."""
+    from traj2action.train.config import DataConfig
+
+    default = (DataConfig.human_trajectory_fps, DataConfig.robot_trajectory_fps)
     robot = [_data("ptt", "robot", scale.robot_demos, scale)]
     human = [_data("ptt", "human", scale.human_demos, scale)]
     runs = []
     for hf in (30, 15, 10):
         for rf in (30, 10, 5):
+            tags = (("human_fps", hf), ("robot_fps", rf))
+            if (hf, rf) == default:
+                runs.append(_from_main(scale, "ptt_traj_human", label=f"h{hf}_r{rf}", tags=tags))
+                continue
             runs.append(
                 _run(
                     scale,
@@ -153,7 +170,7 @@ def suite_fps(scale: SuiteScale) -> list[RunSpec]:
                     robot,
                     human,
                     overrides=(f"data.human_trajectory_fps={hf}", f"data.robot_trajectory_fps={rf}"),
-                    tags=(("human_fps", hf), ("robot_fps", rf)),
+                    tags=tags,
                 )
             )
     return runs
