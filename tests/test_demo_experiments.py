@@ -96,3 +96,28 @@ def test_a_run_dir_of_another_command_is_refused_not_reused(tmp_path):
     (run / "sim_version.json").write_text('{"sim_version": 1}')  # trained on an older simulation's data
     with pytest.raises(RuntimeError, match="simulation version 1"):
         ensure_trained(tmp_path / "runs", tmp_path / "data", spec, progress=False)
+
+
+def test_cli_refuses_a_run_dir_of_another_command_without_a_traceback(tmp_path, capsys):
+    from traj2action.cli.main import main
+
+    run = tmp_path / "zero-shot" / "runs" / "zs_baseline"
+    run.mkdir(parents=True)
+    (run / "run.json").write_text('{"command": "traj2action train --steps 1"}')
+    code = main(
+        [
+            "experiment",
+            "zero-shot",
+            "--scale",
+            "tiny",
+            "--out",
+            str(tmp_path),
+            "--no-docs",
+            "--no-progress",
+            "--only",
+            "zs_baseline",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "holds a run of another command" in err and "Traceback" not in err
+    assert (run / "run.json").read_text() == '{"command": "traj2action train --steps 1"}'  # left as it was

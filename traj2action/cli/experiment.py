@@ -32,8 +32,10 @@ def _run(args: argparse.Namespace) -> int:
         for spec in suite_runs(args.name, args.scale):
             human = sum(d.episodes for d in spec.human)
             robot = sum(d.episodes for d in spec.robot)
+            shared = f" (run of {spec.shared_with})" if spec.shared_with else ""
             print(
-                f"{spec.name:<24} {spec.variant:<14} {spec.eval_task} robot={robot} human={human} {spec.overrides}"
+                f"{spec.name:<24} {spec.variant:<14} {spec.eval_task} robot={robot} human={human} "
+                f"{spec.overrides}{shared}"
             )
         return 0
     result = run_suite(

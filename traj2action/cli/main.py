@@ -11,6 +11,7 @@ import sys
 
 import traj2action
 import traj2action.cli as cli_pkg
+from traj2action.errors import RunError
 
 _NOT_COMMANDS = {"main", "common"}
 
@@ -42,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, KeyError) as e:
+    except (ValueError, FileNotFoundError, KeyError, RunError) as e:
         if os.environ.get("TRAJ2ACTION_DEBUG"):
             raise
         print(f"traj2action {args.command}: error: {e}", file=sys.stderr)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from traj2action.config import frozen, to_dict
+from traj2action.errors import RunError
 
 DONE = "collected.json"
 
@@ -131,14 +132,14 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
     if info.is_file():
         saved = json.loads(info.read_text())
         if saved.get("command") != shlex.join(cmd):
-            raise RuntimeError(
+            raise RunError(
                 f"{out} holds a run of another command ({saved.get('command')!r}, now {shlex.join(cmd)!r}); "
                 "move it away or pass another --out"
             )
         if saved.get("status") == "finished":
             made_by = json.loads(marker.read_text())["sim_version"] if marker.is_file() else None
             if made_by != SIM_VERSION:
-                raise RuntimeError(
+                raise RunError(
                     f"{out} was trained on data of simulation version {made_by} (now {SIM_VERSION}); "
                     "move it away or pass another --out"
                 )

@@ -25,6 +25,7 @@ from traj2action.constants import (
     STATE,
     TRAJECTORY_STATE,
 )
+from traj2action.errors import RunError
 from traj2action.geometry import pose_delta
 from traj2action.sim.env import SimEnv
 from traj2action.sim.experts import make_expert
@@ -196,7 +197,7 @@ def collect(
         json.dumps({"convention": "opencv", "cameras": camera_params}, indent=1)
     )
     if saved < episodes:
-        raise RuntimeError(
+        raise RunError(
             f"only {saved} of {episodes} {task} {embodiment} demos succeeded in {len(seeds)} attempts "
             f"({failures} failures); the saved ones are in {out_dir}"
         )
