@@ -145,6 +145,27 @@ def test_killed_save_is_never_loaded(tmp_path, monkeypatch):
     assert not any(p.name.startswith(".tmp-") for p in (run / ck.CHECKPOINTS).iterdir())
 
 
+def test_a_killed_segment_keeps_its_time_up_to_its_last_checkpoint(tmp_path, monkeypatch):
+    run = tmp_path / "r"
+    real_save = ck.save_checkpoint
+
+    def dying_save(run_dir, step, *a, **k):
+        if step == 2:
+            raise KeyboardInterrupt  # killed before the second checkpoint
+        return real_save(run_dir, step, *a, **k)
+
+    monkeypatch.setattr(ck, "save_checkpoint", dying_save)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(), run, _data(), progress=False)
+    monkeypatch.undo()
+    (killed,) = json.loads((run / "run.json").read_text())["segments"]
+    assert killed["to_step"] == 1 and killed["wall_s"] > 0
+    train(_cfg(), run, _data(), progress=False)
+    info = json.loads((run / "run.json").read_text())
+    assert [(s["from_step"], s["to_step"]) for s in info["segments"]] == [(0, 1), (1, 3)]
+    assert info["wall_s"] == pytest.approx(sum(s["wall_s"] for s in info["segments"]))
+
+
 def test_truncated_checkpoint_is_refused(tmp_path):
     run = tmp_path / "r"
     train(_cfg("steps=1"), run, _data(), progress=False)

@@ -311,6 +311,9 @@ def train(
         bar.update(1)
         if done % cfg.save_every == 0 or done == cfg.steps:
             ckpt_path = save(done)
+            if main:  # a killed segment keeps its time up to its last checkpoint (the resume starts there)
+                info["segments"][-1].update(to_step=done, wall_s=time.monotonic() - t_start)
+                _write_run_info(run_dir, info)
     bar.close()
     wall = time.monotonic() - t_start
     if cfg.log_with:
