@@ -155,7 +155,7 @@ def run_suite(
         rows.append(row)
     result = {"suite": suite, "scale": scale, "scale_settings": SCALES[scale].__dict__, "rows": rows}
     result["wall_s"] = time.monotonic() - t0
-    out.mkdir(parents=True, exist_ok=True)  # a suite of shared runs only has nothing of its own yet
+    out.mkdir(parents=True, exist_ok=True)  # a suite whose runs are all shared has no folder of its own yet
     (out / "results.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
     table = markdown_table(suite, rows)
     (out / "table.md").write_text(table + "\n")

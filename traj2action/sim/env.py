@@ -213,7 +213,7 @@ class SimEnv(gym.Env):
         obs = {
             STATE: state,
             TRAJECTORY_STATE: state[:3].copy(),
-            ENVIRONMENT_STATE: self.environment_state(),
+            ENVIRONMENT_STATE: self.environment_state(state[:3]),
         }
         if self.embodiment == "human":
             obs[HAND_KEYPOINTS_3D] = self.agent.keypoints().astype(np.float32)
@@ -222,11 +222,11 @@ class SimEnv(gym.Env):
                 obs[f"{IMAGE_PREFIX}{cam}"] = self.render_camera(cam)
         return obs
 
-    def environment_state(self) -> np.ndarray:
-        """(7 * bodies,) [pos (3) relative to the agent's endpoint, quat xyzw (4)] per task body, in
+    def environment_state(self, endpoint: np.ndarray) -> np.ndarray:
+        """(7 * bodies,) [pos (3) relative to ``endpoint`` (3,), the agent's, quat xyzw (4)] per task body, in
         ``task.bodies`` order. Relative positions are what a state policy must act on; with absolute ones
         the from-scratch PWB baseline scored 0/50, with relative ones 15/20 (docs/results.md)."""
-        endpoint = self.agent.state()[:3].astype(np.float64)
+        endpoint = np.asarray(endpoint, np.float64)
         return np.concatenate(
             [np.concatenate([self.body_pos(n) - endpoint, self.body_quat(n)]) for n in self.task.bodies]
         ).astype(np.float32)
