@@ -5,7 +5,7 @@ import json
 import pytest
 
 from traj2action.experiments.runner import run_suite, update_results_md
-from traj2action.experiments.suites import SUITES, blue_tray_configs, suite_runs
+from traj2action.experiments.suites import SCALES, SUITES, blue_tray_configs, suite_runs
 
 
 def test_suite_definitions():
@@ -22,6 +22,9 @@ def test_suite_definitions():
     assert zs[1].eval_configs == blue_tray_configs() and 0 < len(blue_tray_configs()) < 50
     scaling = [sum(d.episodes for d in s.human) for s in suite_runs("scaling", "cpu")]
     assert scaling == sorted(scaling) and scaling[0] == 0
+    for name in ("scaling", "substitution", "fps"):  # the curves run on the scale's task
+        assert {s.eval_task for s in suite_runs(name, "cpu")} == {SCALES["cpu"].curve_task}
+        assert {s.eval_task for s in suite_runs(name, "tiny")} == {"ptt"}  # the paper's
     for name in SUITES:
         names = [s.name for s in suite_runs(name, "tiny")]
         assert len(names) == len(set(names))
@@ -34,7 +37,8 @@ def test_shared_runs_are_mains_runs_with_the_same_command(tmp_path):
 
     main = {s.name: s for s in suite_runs("main", "cpu")}
     shared = [s for name in SUITES for s in suite_runs(name, "cpu") if s.shared_with]
-    assert {s.name for s in shared} == {"ptt_baseline", "ptt_traj_robot", "ptt_traj_human"}
+    task = SCALES["cpu"].curve_task
+    assert {s.name for s in shared} == {f"{task}_baseline", f"{task}_traj_robot", f"{task}_traj_human"}
     for s in shared:
         assert s.shared_with == "main"
         assert train_command(s, [], [], tmp_path) == train_command(main[s.name], [], [], tmp_path)

@@ -29,10 +29,10 @@ def paper_figure(suite: str, row: dict[str, Any], paper: dict[str, Any]) -> floa
         return paper.get("main_results_percent", {}).get(row["label"], {}).get(task)
     if suite == "zero-shot" and row["label"] == "traj_expert_with_human":
         return paper.get("zero_shot_blue_tray", {}).get("success")
-    if suite == "fps" and (row.get("human_fps"), row.get("robot_fps")) == (30, 10):
+    if suite == "fps" and task == "PTT" and (row.get("human_fps"), row.get("robot_fps")) == (30, 10):
         return paper.get("trajectory_fps_best", {}).get("PTT_success")
     if suite == "scaling" and row.get("human_demos") == 0:
-        return paper.get("human_data_scaling", {}).get("PTT", {}).get("0")
+        return paper.get("human_data_scaling", {}).get(task, {}).get("0")
     return None
 
 

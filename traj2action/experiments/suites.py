@@ -20,6 +20,9 @@ from .pipeline import DataSpec, RunSpec, Scale
 class SuiteScale(Scale):
     image_preset: str = "sim"  # the image-based PWB pair kept beside the state-based suite
     image_steps: int = 1000  # with the preset's schedule (decay over 3,000 steps)
+    # The task of the scaling, substitution and fps suites. The paper runs them on PTT; at a scale where
+    # PTT sits at the floor for every variant (docs/results.md) the curves would only measure zeros.
+    curve_task: str = "ptt"
 
 
 SCALES = {
@@ -32,6 +35,7 @@ SCALES = {
         trials=50,
         image_size=96,
         overrides=("save_every=500", "schedule.decay_steps=1500", "torch_threads=1"),
+        curve_task="pwb",  # the one task these from-scratch state policies learn at 30 robot demos
     ),
     # Smoke test of the suite definitions.
     "tiny": SuiteScale(
@@ -105,60 +109,61 @@ def _from_main(scale: SuiteScale, name: str, **fields) -> RunSpec:
 
 
 def suite_scaling(scale: SuiteScale) -> list[RunSpec]:
-    """PTT success as human demos grow from 0 to all, at fixed robot data (both ends are ``main``'s runs)."""
-    robot = [_data("ptt", "robot", scale.robot_demos, scale)]
-    runs = [_from_main(scale, "ptt_traj_robot", label="human_0", tags=(("human_demos", 0),))]
+    """Success as human demos grow from 0 to all, at fixed robot data (both ends are ``main``'s runs)."""
+    task = scale.curve_task
+    robot = [_data(task, "robot", scale.robot_demos, scale)]
+    runs = [_from_main(scale, f"{task}_traj_robot", label="human_0", tags=(("human_demos", 0),))]
     for n in sorted({max(1, round(scale.human_demos * frac)) for frac in (0.25, 0.5)} - {scale.human_demos}):
-        human = [_data("ptt", "human", n, scale)]
+        human = [_data(task, "human", n, scale)]
         runs.append(
             _run(
                 scale,
-                f"ptt_human_{n}",
+                f"{task}_human_{n}",
                 f"human_{n}",
                 "traj2action",
-                "ptt",
+                task,
                 robot,
                 human,
                 tags=(("human_demos", n),),
             )
         )
     n = scale.human_demos
-    runs.append(_from_main(scale, "ptt_traj_human", label=f"human_{n}", tags=(("human_demos", n),)))
+    runs.append(_from_main(scale, f"{task}_traj_human", label=f"human_{n}", tags=(("human_demos", n),)))
     return runs
 
 
 def suite_substitution(scale: SuiteScale) -> list[RunSpec]:
     """Fewer robot demos plus human demos against robot-only; collection minutes come from the datasets.
-    The robot-only rows are ``main``'s PTT runs."""
-    fewer = [
-        _data("ptt", "robot", max(1, round(scale.robot_demos * 270 / 408)), scale)
-    ]  # the paper's 270/408
+    The robot-only rows are ``main``'s runs."""
+    task = scale.curve_task
+    fewer = [_data(task, "robot", max(1, round(scale.robot_demos * 270 / 408)), scale)]  # the paper's 270/408
     runs = [
-        _from_main(scale, "ptt_baseline", label="baseline"),
-        _from_main(scale, "ptt_traj_robot", label="traj_expert"),
+        _from_main(scale, f"{task}_baseline", label="baseline"),
+        _from_main(scale, f"{task}_traj_robot", label="traj_expert"),
     ]
     for n in sorted(
         {max(1, round(scale.human_demos * frac)) for frac in (120 / 635, 240 / 635, 1.0)}
     ):  # paper: of 635
-        human = [_data("ptt", "human", n, scale)]
-        runs.append(_run(scale, f"sub_fewer_human_{n}", "traj_expert", "traj2action", "ptt", fewer, human))
+        human = [_data(task, "human", n, scale)]
+        runs.append(_run(scale, f"sub_fewer_human_{n}", "traj_expert", "traj2action", task, fewer, human))
     return runs
 
 
 def suite_fps(scale: SuiteScale) -> list[RunSpec]:
     """The grid of human vs robot trajectory sampling fps (the datasets record at 30 fps). The training
-    default (human 30, robot 10: the paper's best) is ``main``'s PTT run with human data."""
+    default (human 30, robot 10: the paper's best) is ``main``'s run with human data."""
     from traj2action.train.config import DataConfig
 
+    task = scale.curve_task
     default = (DataConfig.human_trajectory_fps, DataConfig.robot_trajectory_fps)
-    robot = [_data("ptt", "robot", scale.robot_demos, scale)]
-    human = [_data("ptt", "human", scale.human_demos, scale)]
+    robot = [_data(task, "robot", scale.robot_demos, scale)]
+    human = [_data(task, "human", scale.human_demos, scale)]
     runs = []
     for hf in (30, 15, 10):
         for rf in (30, 10, 5):
             tags = (("human_fps", hf), ("robot_fps", rf))
             if (hf, rf) == default:
-                runs.append(_from_main(scale, "ptt_traj_human", label=f"h{hf}_r{rf}", tags=tags))
+                runs.append(_from_main(scale, f"{task}_traj_human", label=f"h{hf}_r{rf}", tags=tags))
                 continue
             runs.append(
                 _run(
@@ -166,7 +171,7 @@ def suite_fps(scale: SuiteScale) -> list[RunSpec]:
                     f"fps_h{hf}_r{rf}",
                     f"h{hf}_r{rf}",
                     "traj2action",
-                    "ptt",
+                    task,
                     robot,
                     human,
                     overrides=(f"data.human_trajectory_fps={hf}", f"data.robot_trajectory_fps={rf}"),
