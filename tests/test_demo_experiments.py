@@ -125,3 +125,25 @@ def test_cli_refuses_a_run_dir_of_another_command_without_a_traceback(tmp_path, 
     err = capsys.readouterr().err
     assert code == 2 and "holds a run of another command" in err and "Traceback" not in err
     assert (run / "run.json").read_text() == '{"command": "traj2action train --steps 1"}'  # left as it was
+
+
+def _row(score, **tags):
+    return {"run": "r", "task": "pwb", "robot_demos": 30, "score": score, "ci95": [score / 2, 1.0], **tags}
+
+
+@pytest.mark.parametrize(
+    "suite, rows",
+    [
+        ("scaling", [_row(0.5, human_demos=90, paper=None), _row(0.2, human_demos=0, paper=50.0)]),
+        (
+            "fps",
+            [_row(0.4, human_fps=30, robot_fps=10), _row(0.1, human_fps=10, robot_fps=5)],
+        ),  # cells missing
+        ("main", [_row(0.3, paper=48.0)]),
+    ],
+)
+def test_every_suite_plots(tmp_path, suite, rows):
+    from traj2action.experiments.runner import plot_suite
+
+    plot_suite(tmp_path / "plot.png", suite, rows)
+    assert (tmp_path / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

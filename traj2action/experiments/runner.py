@@ -85,31 +85,77 @@ def markdown_table(suite: str, rows: list[dict[str, Any]]) -> str:
 
 
 def plot_suite(path: Path, suite: str, rows: list[dict[str, Any]]) -> None:
-    """Scores with 95% intervals, ours (bars) and the paper's (markers) where it reports one."""
+    """Scores with 95% intervals, ours and the paper's where it reports one: success against human demos for
+    ``scaling``, the human x robot fps grid for ``fps``, one bar per run otherwise."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(rows) + 2), 4))
-    x = range(len(rows))
-    scores = [100 * r["score"] for r in rows]
-    err = [
-        [100 * (r["score"] - r["ci95"][0]) for r in rows],
-        [100 * (r["ci95"][1] - r["score"]) for r in rows],
-    ]
-    ax.bar(x, scores, yerr=err, capsize=4, color="#2a7ab9", label="ours (simulation, 95% CI)")
-    paper = [(i, r["paper"]) for i, r in enumerate(rows) if r.get("paper") is not None]
-    if paper:
-        ax.plot([i for i, _ in paper], [p for _, p in paper], "k_", ms=18, mew=2, label="paper (real robot)")
-    ax.set_xticks(list(x), [r["run"] for r in rows], rotation=60, ha="right", fontsize=8)
-    ax.set_ylim(0, 100)
-    ax.set_ylabel("success rate / task progress (%)")
-    ax.set_title(f"experiment: {suite}")
-    ax.legend(fontsize=8)
+    fig, ax = plt.subplots(
+        figsize=(5, 4) if suite in ("scaling", "fps") else (max(5.0, 0.6 * len(rows) + 2), 4)
+    )
+    if suite == "fps":
+        _fps_grid(fig, ax, rows)
+    else:
+        if suite == "scaling":
+            rows = sorted(rows, key=lambda r: r["human_demos"])
+            x = [r["human_demos"] for r in rows]
+            ax.errorbar(
+                x, [100 * r["score"] for r in rows], yerr=_err(rows), fmt="o-", capsize=4, label="ours"
+            )
+            ax.set_xlabel(f"human demos ({rows[0]['robot_demos']} robot demos, {rows[0]['task'].upper()})")
+        else:
+            x = list(range(len(rows)))
+            ax.bar(
+                x,
+                [100 * r["score"] for r in rows],
+                yerr=_err(rows),
+                capsize=4,
+                color="#2a7ab9",
+                label="ours (simulation, 95% CI)",
+            )
+            ax.set_xticks(x, [r["run"] for r in rows], rotation=60, ha="right", fontsize=8)
+        paper = [(xi, r["paper"]) for xi, r in zip(x, rows, strict=True) if r.get("paper") is not None]
+        if paper:
+            ax.plot(
+                [i for i, _ in paper], [p for _, p in paper], "k_", ms=18, mew=2, label="paper (real robot)"
+            )
+        ax.set_ylim(0, 100)
+        ax.set_ylabel("success rate / task progress (%)")
+        ax.set_title(f"experiment: {suite}")
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _fps_grid(fig, ax, rows: list[dict[str, Any]]) -> None:
+    """Human fps (rows) x robot fps (columns), each cell its score and 95% interval."""
+    human = sorted({r["human_fps"] for r in rows}, reverse=True)
+    robot = sorted({r["robot_fps"] for r in rows}, reverse=True)
+    grid = {(r["human_fps"], r["robot_fps"]): r for r in rows}
+    cells = [[100 * grid[h, r]["score"] if (h, r) in grid else float("nan") for r in robot] for h in human]
+    image = ax.imshow(cells, cmap="viridis", vmin=0, vmax=100)
+    for (i, h), (j, r) in ((a, b) for a in enumerate(human) for b in enumerate(robot)):
+        if (h, r) in grid:
+            lo, hi = grid[h, r]["ci95"]
+            label = f"{cells[i][j]:.0f}\n[{100 * lo:.0f}, {100 * hi:.0f}]"
+            ax.text(j, i, label, ha="center", va="center", color="w", fontsize=8)
+    ax.set_xticks(range(len(robot)), [str(r) for r in robot])
+    ax.set_yticks(range(len(human)), [str(h) for h in human])
+    ax.set_xlabel("robot trajectory fps")
+    ax.set_ylabel("human trajectory fps")
+    ax.set_title(f"experiment: fps ({rows[0]['task'].upper()}, score % [95% CI])")
+    fig.colorbar(image, ax=ax, label="success (%)")
+
+
+def _err(rows: list[dict[str, Any]]) -> list[list[float]]:
+    """(2, N) distances from each score down and up to its 95% interval, in percent."""
+    return [
+        [100 * (r["score"] - r["ci95"][0]) for r in rows],
+        [100 * (r["ci95"][1] - r["score"]) for r in rows],
+    ]
 
 
 def update_results_md(path: Path, suite: str, body: str) -> None:
