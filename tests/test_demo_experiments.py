@@ -135,15 +135,24 @@ def _row(score, **tags):
     "suite, rows",
     [
         ("scaling", [_row(0.5, human_demos=90, paper=None), _row(0.2, human_demos=0, paper=50.0)]),
-        (
-            "fps",
-            [_row(0.4, human_fps=30, robot_fps=10), _row(0.1, human_fps=10, robot_fps=5)],
-        ),  # cells missing
+        ("fps", [_row(0.4, human_fps=30, robot_fps=10), _row(0.1, human_fps=10, robot_fps=5)]),
         ("main", [_row(0.3, paper=48.0)]),
     ],
+    ids=["curve", "grid-with-missing-cells", "bars"],
 )
 def test_every_suite_plots(tmp_path, suite, rows):
     from traj2action.experiments.runner import plot_suite
 
     plot_suite(tmp_path / "plot.png", suite, rows)
     assert (tmp_path / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_paper_figures_only_where_the_paper_reports_the_task():
+    from traj2action.experiments.runner import load_paper_reference, paper_figure
+
+    paper = load_paper_reference()
+    fps_default = {"human_fps": 30, "robot_fps": 10, "label": "h30_r10"}
+    assert paper_figure("fps", {**fps_default, "task": "ptt"}, paper) == 76
+    assert paper_figure("fps", {**fps_default, "task": "pwb"}, paper) is None
+    assert paper_figure("scaling", {"task": "spc", "human_demos": 0, "label": "human_0"}, paper) == 37.75
+    assert paper_figure("scaling", {"task": "pwb", "human_demos": 0, "label": "human_0"}, paper) is None

@@ -29,8 +29,8 @@ def paper_figure(suite: str, row: dict[str, Any], paper: dict[str, Any]) -> floa
         return paper.get("main_results_percent", {}).get(row["label"], {}).get(task)
     if suite == "zero-shot" and row["label"] == "traj_expert_with_human":
         return paper.get("zero_shot_blue_tray", {}).get("success")
-    if suite == "fps" and task == "PTT" and (row.get("human_fps"), row.get("robot_fps")) == (30, 10):
-        return paper.get("trajectory_fps_best", {}).get("PTT_success")
+    if suite == "fps" and (row.get("human_fps"), row.get("robot_fps")) == (30, 10):
+        return paper.get("trajectory_fps_best", {}).get(f"{task}_success")
     if suite == "scaling" and row.get("human_demos") == 0:
         return paper.get("human_data_scaling", {}).get(task, {}).get("0")
     return None
@@ -92,42 +92,36 @@ def plot_suite(path: Path, suite: str, rows: list[dict[str, Any]]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(
-        figsize=(5, 4) if suite in ("scaling", "fps") else (max(5.0, 0.6 * len(rows) + 2), 4)
-    )
+    wide = suite not in ("scaling", "fps")
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(rows) + 2) if wide else 5.0, 4))
     if suite == "fps":
         _fps_grid(fig, ax, rows)
     else:
-        if suite == "scaling":
-            rows = sorted(rows, key=lambda r: r["human_demos"])
-            x = [r["human_demos"] for r in rows]
-            ax.errorbar(
-                x, [100 * r["score"] for r in rows], yerr=_err(rows), fmt="o-", capsize=4, label="ours"
-            )
-            ax.set_xlabel(f"human demos ({rows[0]['robot_demos']} robot demos, {rows[0]['task'].upper()})")
-        else:
-            x = list(range(len(rows)))
-            ax.bar(
-                x,
-                [100 * r["score"] for r in rows],
-                yerr=_err(rows),
-                capsize=4,
-                color="#2a7ab9",
-                label="ours (simulation, 95% CI)",
-            )
-            ax.set_xticks(x, [r["run"] for r in rows], rotation=60, ha="right", fontsize=8)
-        paper = [(xi, r["paper"]) for xi, r in zip(x, rows, strict=True) if r.get("paper") is not None]
-        if paper:
-            ax.plot(
-                [i for i, _ in paper], [p for _, p in paper], "k_", ms=18, mew=2, label="paper (real robot)"
-            )
-        ax.set_ylim(0, 100)
-        ax.set_ylabel("success rate / task progress (%)")
-        ax.set_title(f"experiment: {suite}")
-        ax.legend(fontsize=8)
+        _scores(ax, suite, rows)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _scores(ax, suite: str, rows: list[dict[str, Any]]) -> None:
+    """A curve over human demos (``scaling``) or one bar per run, with the paper's figures as markers."""
+    if suite == "scaling":
+        rows = sorted(rows, key=lambda r: r["human_demos"])
+        x = [r["human_demos"] for r in rows]
+        ax.errorbar(x, [100 * r["score"] for r in rows], yerr=_err(rows), fmt="o-", capsize=4, label="ours")
+        ax.set_xlabel(f"human demos ({rows[0]['robot_demos']} robot demos, {rows[0]['task'].upper()})")
+    else:
+        x = list(range(len(rows)))
+        scores = [100 * r["score"] for r in rows]
+        ax.bar(x, scores, yerr=_err(rows), capsize=4, color="#2a7ab9", label="ours (simulation, 95% CI)")
+        ax.set_xticks(x, [r["run"] for r in rows], rotation=60, ha="right", fontsize=8)
+    paper = [(xi, r["paper"]) for xi, r in zip(x, rows, strict=True) if r.get("paper") is not None]
+    if paper:
+        ax.plot([i for i, _ in paper], [p for _, p in paper], "k_", ms=18, mew=2, label="paper (real robot)")
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("success rate / task progress (%)")
+    ax.set_title(f"experiment: {suite}")
+    ax.legend(fontsize=8)
 
 
 def _fps_grid(fig, ax, rows: list[dict[str, Any]]) -> None:
