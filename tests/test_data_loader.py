@@ -24,12 +24,11 @@ def pair(tmp_path_factory):
     return robot, human
 
 
-def test_robot_chunks_and_padding(pair):
+def test_robot_chunks_and_padding_at_the_recorded_rate(pair):
     robot, _ = pair
-    cfg = LoaderConfig(image_size=32, chunk_size=8, robot_trajectory_fps=10)
+    cfg = LoaderConfig(image_size=32, chunk_size=8, robot_trajectory_fps=30)
     td = TrajectoryDataset([robot], cfg)
-    ds = Dataset(robot)
-    ep = ds.episode(1)
+    ep = Dataset(robot).episode(1)
     n = len(ep[C.ACTION])
     base = 40  # episode 1 starts at item 40
     s = td[base + 5]
@@ -37,22 +36,48 @@ def test_robot_chunks_and_padding(pair):
     assert not s[C.ACTION_IS_PAD].any() and s[C.HAS_ACTION]
     np.testing.assert_array_equal(s[C.STATE], ep[C.STATE][5])
     np.testing.assert_array_equal(s[C.TRAJECTORY_STATE], ep[C.TRAJECTORY_STATE][5])
-    # trajectory at 10 fps from 30 fps data: stride 3, positions t+3 .. t+24
-    np.testing.assert_array_equal(s[C.TRAJECTORY], ep[C.TRAJECTORY_STATE][5 + 3 * np.arange(1, 9)])
-    assert not s[C.TRAJECTORY_IS_PAD].any()
-    # near the end: last-value repetition and pad flags
-    t = n - 3
-    s = td[base + t]
+    # action k ends where trajectory point k is: positions t+1 .. t+8
+    np.testing.assert_array_equal(s[C.TRAJECTORY], ep[C.TRAJECTORY_STATE][6:14])
+    # near the end the chunk holds still: last position repeated, zero motion with the last gripper command
+    s = td[base + n - 3]
     np.testing.assert_array_equal(s[C.ACTION_IS_PAD], np.arange(8) >= 3)
-    np.testing.assert_array_equal(s[C.ACTION][3:], np.repeat(ep[C.ACTION][-1:], 5, 0))
-    np.testing.assert_array_equal(s[C.TRAJECTORY_IS_PAD], np.ones(8, bool))
-    np.testing.assert_array_equal(s[C.TRAJECTORY], np.repeat(ep[C.TRAJECTORY_STATE][-1:], 8, 0))
+    np.testing.assert_array_equal(s[C.ACTION][:3], ep[C.ACTION][n - 3 :])
+    assert not s[C.ACTION][3:, :6].any() and (s[C.ACTION][3:, 6] == ep[C.ACTION][-1, 6]).all()
+    np.testing.assert_array_equal(s[C.TRAJECTORY_IS_PAD], np.arange(8) >= 2)
+    np.testing.assert_array_equal(s[C.TRAJECTORY][2:], np.repeat(ep[C.TRAJECTORY_STATE][-1:], 6, 0))
     assert s[C.ENVIRONMENT_STATE].shape == (4,)
     assert s[C.TASK] == "pick up the water bottle" and s["embodiment"] == "robot"
     for cam in C.CAMERAS:
         img = s[f"{C.IMAGE_PREFIX}{cam}"]
         assert img.shape == (3, 32, 32) and img.dtype == np.float32 and img.min() >= -1 and img.max() <= 1
         assert s[f"{C.IMAGE_MASK_PREFIX}{cam}"]
+
+
+def test_actions_follow_the_robot_trajectory_clock(pair, tmp_path):
+    """At 10 fps from 30 fps data, action k moves the robot from trajectory point k-1 to point k, and the
+    sample equals the one of the dataset resampled to 10 fps on disk (the paper's preprocessing)."""
+    from traj2action.data.resample import resample_dataset
+    from traj2action.geometry import apply_delta
+
+    robot, _ = pair
+    cfg = LoaderConfig(image_size=32, chunk_size=8, robot_trajectory_fps=10)
+    td = TrajectoryDataset([robot], cfg)
+    ep = Dataset(robot).episode(1)
+    s = td[40 + 6]
+    pos, quat = ep[C.STATE][6, :3].astype(np.float64), ep[C.STATE][6, 3:7].astype(np.float64)
+    for k in range(8):
+        pos, quat = apply_delta(pos, quat, s[C.ACTION][k])
+        np.testing.assert_allclose(pos, s[C.TRAJECTORY][k], atol=1e-5)  # trajectory_state = EE position
+        np.testing.assert_allclose(np.abs(quat @ ep[C.STATE][6 + 3 * (k + 1), 3:7]), 1, atol=1e-5)
+    assert s[C.ACTION][-1, 6] == ep[C.ACTION][6 + 3 * 8 - 1, 6]  # latest gripper command of the interval
+    slow = resample_dataset(robot, tmp_path / "r10", fps=10)
+    td10 = TrajectoryDataset([slow], cfg)
+    for t in (0, 3, 9, 36, 39):  # phase-0 frames, the last ones padded
+        a, b = td[40 + t], td10[14 + t // 3]
+        for key in (C.ACTION, C.ACTION_IS_PAD, C.TRAJECTORY, C.TRAJECTORY_IS_PAD, C.STATE):
+            np.testing.assert_allclose(a[key], b[key], atol=1e-6, err_msg=f"{key} at frame {t}")
+    end = td[40 + 39]
+    assert end[C.ACTION_IS_PAD][1:].all() and not end[C.ACTION][:, :6].any()
 
 
 def test_human_rows(pair):
@@ -66,7 +91,18 @@ def test_human_rows(pair):
     np.testing.assert_array_equal(s[C.TRAJECTORY], ep[C.TRAJECTORY_STATE][11:19])
     assert s[f"{C.IMAGE_MASK_PREFIX}left"] and not s[f"{C.IMAGE_MASK_PREFIX}ego"]
     assert (s[f"{C.IMAGE_PREFIX}ego"] == -1).all()
-    assert not s[C.ENVIRONMENT_STATE].any()  # robot has env state, human rows get zeros
+    assert not s[C.ENVIRONMENT_STATE].any()  # a human dataset without a scene state: zeros
+
+
+def test_human_rows_carry_their_own_environment_state(pair, tmp_path):
+    robot, _ = pair
+    human = write_synthetic(
+        tmp_path / "h", "human", episodes=1, length=30, image_size=32, environment_state_dim=4, seed=2
+    )
+    td = TrajectoryDataset([robot, human], LoaderConfig(images=False, chunk_size=4))
+    s = td[120 + 7]
+    np.testing.assert_array_equal(s[C.ENVIRONMENT_STATE], Dataset(human).episode(0)[C.ENVIRONMENT_STATE][7])
+    assert s[C.ENVIRONMENT_STATE].any()
 
 
 def test_batches_collate(pair):
@@ -101,12 +137,12 @@ def test_state_only_and_workers(pair):
 def test_fps_mismatch_is_an_error(pair, tmp_path):
     robot, human = pair
     other = write_synthetic(tmp_path / "r10", "robot", episodes=1, length=20, image_size=32, fps=10)
-    with pytest.raises(DatasetError, match=r"r10.*'fps'.*10 fps mixed with robot data at 30"):
-        TrajectoryDataset([robot, other], LoaderConfig())
+    mixed = TrajectoryDataset([robot, other], LoaderConfig(images=False))  # both give 10 Hz actions
+    assert mixed.strides == [3, 1]
+    with pytest.raises(DatasetError, match=r"r10.*'fps'.*trajectory fps 30 must divide the dataset fps 10"):
+        TrajectoryDataset([robot, other], LoaderConfig(robot_trajectory_fps=30))
     with pytest.raises(DatasetError, match=r"human.*'fps'.*trajectory fps 7 must divide"):
         TrajectoryDataset([human], LoaderConfig(human_trajectory_fps=7))
-    with pytest.raises(DatasetError, match=r"'fps'"):
-        TrajectoryDataset([robot], LoaderConfig(robot_fps=10))
     with pytest.raises(ValueError, match="needs both"):
         TrajectoryDataset([robot], LoaderConfig()).sample_weights(0.5)
 

@@ -40,6 +40,8 @@ def test_public_implementation_option_lets_robot_state_see_trajectory_state():
     assert table[S, S_TRAJ] and not block_table()[S, S_TRAJ]
     assert (table ^ block_table()).sum() == 1  # nothing else changes
     assert not table[A, S_TRAJ]
+    both = block_table(True, action_attends_trajectory_state=True)
+    assert both[A, S_TRAJ] and both[S, S_TRAJ] and (both ^ block_table()).sum() == 2
 
 
 def test_random_mask_removes_prefix_from_action_rows_of_chosen_samples_only():

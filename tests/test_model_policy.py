@@ -101,8 +101,11 @@ def _capture_velocity_grads(policy):
     return seen
 
 
-def test_loss_has_three_parts_and_only_real_steps_dims_and_rows_get_gradient():
-    policy, cfg = _policy()
+@pytest.mark.parametrize("on_padding", [True, False])
+def test_loss_has_three_parts_and_only_real_dims_and_rows_get_gradient(on_padding):
+    """Padded steps (a chunk past the episode end, holding still) are supervised by default, as the
+    action expert sees them in training; ``loss_on_padding=false`` leaves them out."""
+    policy, cfg = _policy("traj2action", f"loss_on_padding={str(on_padding).lower()}")
     seen = _capture_velocity_grads(policy)
     batch = synthetic_batch(cfg, 4, human_rows=1)
     batch[C.ACTION_IS_PAD][0, -3:] = True
@@ -115,16 +118,24 @@ def test_loss_has_three_parts_and_only_real_steps_dims_and_rows_get_gradient():
     g = seen["action"].grad  # (B, H, max_action_dim): velocities of the H action tokens
     real = torch.zeros_like(g, dtype=torch.bool)
     real[:3, :, : cfg.action_dim] = True  # robot rows, real dims ...
-    real[0, -3:] = False  # ... minus the padded steps
+    real[0, -3:, : cfg.action_dim] = on_padding  # ... and the padded steps only when supervised
     assert not g[~real].any()
     assert (g[real] != 0).float().mean() > 0.99
 
     g = seen["trajectory"].grad
     real = torch.zeros_like(g, dtype=torch.bool)
     real[:, :, : cfg.trajectory_dim] = True  # human rows count for the trajectory
-    real[1, -2:] = False
+    real[1, -2:, : cfg.trajectory_dim] = on_padding
     assert not g[~real].any()
     assert (g[real] != 0).float().mean() > 0.99
+
+
+def test_loss_weights_scale_the_two_parts():
+    policy, cfg = _policy("traj2action", "trajectory_loss_weight=0.3", "action_loss_weight=0.7")
+    out = _loss(policy, synthetic_batch(cfg, 4, human_rows=1))
+    assert torch.allclose(out["loss"], 0.3 * out["trajectory_loss"] + 0.7 * out["action_loss"])
+    with pytest.raises(ConfigError, match="action_loss_weight"):
+        _cfg("traj2action", "action_loss_weight=-1").validate()
 
 
 def test_human_rows_never_produce_action_gradients():

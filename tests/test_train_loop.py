@@ -61,7 +61,7 @@ def _stats():
 
 def _data():
     ds = FakeSamples()
-    return TrainingData(ds, torch.ones(len(ds)), _stats(), {"datasets": ["fake"], "tasks": ["pick"]})
+    return TrainingData(ds, (torch.ones(len(ds)),), _stats(), {"datasets": ["fake"], "tasks": ["pick"]})
 
 
 def _cfg(*extra):

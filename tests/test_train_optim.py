@@ -8,7 +8,7 @@ import torch
 from traj2action.config import ConfigError, override
 from traj2action.train.config import TRAIN_PRESETS, ScheduleConfig, with_variant
 from traj2action.train.optim import build_optimizer, build_scheduler, lr_at
-from traj2action.train.sampler import StepBatchSampler, step_indices
+from traj2action.train.sampler import Mixture, StepBatchSampler, step_indices
 
 PAPER = ScheduleConfig()  # 1,000 warm-up, 160,000 cosine decay, floor 2.5e-6
 
@@ -47,18 +47,37 @@ def test_optimizer_and_scheduler_follow_the_schedule():
 
 def test_sampler_is_a_pure_function_of_the_step():
     weights = torch.tensor([1.0, 0.0, 3.0, 1.0])
-    full = iter(StepBatchSampler(weights, 8, seed=5, grad_accum=2))
+    mix = Mixture.single(weights, 8)
+    full = iter(StepBatchSampler(mix, seed=5, grad_accum=2))
     batches = [next(full) for _ in range(6)]
-    resumed = iter(StepBatchSampler(weights, 8, seed=5, start_step=2, grad_accum=2))
+    resumed = iter(StepBatchSampler(mix, seed=5, start_step=2, grad_accum=2))
     assert [next(resumed) for _ in range(2)] == batches[4:6]
-    assert batches[0] + batches[1] == step_indices(0, 8, weights, 5)
+    assert batches[0] + batches[1] == step_indices(0, mix, 5)
+    g = torch.Generator().manual_seed(5 * 1_000_003)  # one pool: exactly torch's multinomial draw
+    assert step_indices(0, mix, 5) == torch.multinomial(weights.double(), 8, True, generator=g).tolist()
     assert all(i != 1 for b in batches for i in b)  # zero weight never drawn
-    ranks = [next(iter(StepBatchSampler(weights, 8, seed=5, rank=r, world_size=2))) for r in (0, 1)]
-    assert sorted(ranks[0] + ranks[1]) == sorted(step_indices(0, 8, weights, 5))
+    ranks = [next(iter(StepBatchSampler(mix, seed=5, rank=r, world_size=2))) for r in (0, 1)]
+    assert sorted(ranks[0] + ranks[1]) == sorted(step_indices(0, mix, 5))
     with pytest.raises(ValueError, match="divisible"):
-        StepBatchSampler(weights, 6, seed=0, grad_accum=4)
+        StepBatchSampler(Mixture.single(weights, 6), seed=0, grad_accum=4)
     with pytest.raises(ValueError, match="weights"):
-        StepBatchSampler(torch.tensor([]), 2, seed=0)
+        Mixture.single(torch.tensor([]), 2)
+
+
+def test_two_pools_give_every_micro_batch_and_process_its_share():
+    robot = torch.tensor([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    human = torch.tensor([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+    mix = Mixture((robot, human), (8, 4))
+    assert mix.batch_size == 12
+    batch = step_indices(3, mix, 0)
+    assert sum(i < 3 for i in batch) == 8 and sum(i >= 3 for i in batch) == 4
+    micro = next(iter(StepBatchSampler(mix, seed=0, start_step=3, grad_accum=2)))
+    assert sum(i < 3 for i in micro) == 4 and sum(i >= 3 for i in micro) == 2
+    for r in (0, 1):
+        part = next(iter(StepBatchSampler(mix, seed=0, start_step=3, rank=r, world_size=2)))
+        assert sum(i < 3 for i in part) == 4 and sum(i >= 3 for i in part) == 2
+    with pytest.raises(ValueError, match="sizes"):
+        Mixture((robot, human[:3]), (1, 1))
 
 
 def test_presets_validate_and_paper_preset_matches_the_paper():

@@ -19,6 +19,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--task", required=True, help="pwb, ptt, srp or spc")
     p.add_argument("--trials", type=int, default=50, help="first N of the 50 fixed configurations")
     p.add_argument("--first-config", type=int, default=0)
+    p.add_argument(
+        "--split",
+        choices=("eval", "val"),
+        default="eval",
+        help="eval: the 50 reported configurations; val: 50 held-out ones, for choosing scales and settings",
+    )
+    p.add_argument("--control-hz", type=float, help="execution rate (default: the checkpoint's training rate)")
     p.add_argument("--out", type=Path, help="output folder (default: CHECKPOINT/eval_TASK)")
     p.add_argument("--execute-steps", type=int, default=10, help="actions executed per predicted chunk")
     p.add_argument("--max-steps", type=int, help="actions per trial (default: the task's time limit)")
@@ -34,6 +41,8 @@ def _run(args: argparse.Namespace) -> int:
     cfg = EvalConfig(
         trials=args.trials,
         first_config=args.first_config,
+        split=args.split,
+        control_hz=args.control_hz,
         execute_steps=args.execute_steps,
         max_steps=args.max_steps,
         seed=args.seed,

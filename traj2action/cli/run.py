@@ -66,20 +66,24 @@ def _run(args: argparse.Namespace) -> int:
     if sim and args.task is not None and args.task not in C.TASKS:
         raise ValueError(f"--task for the simulation must be one of {C.TASKS}, got {args.task!r}")
     realtime = (not sim) if args.realtime is None else args.realtime
-    loop = LoopConfig(
-        control_hz=cfg.control_hz,
-        execute_steps=args.execute_steps,
-        max_steps=args.max_steps,
-        realtime=realtime,
-        policy_timeout_s=args.policy_timeout,
-    )
-    robot = make_robot(cfg, task=args.task if sim else None)
     try:
         client = PolicyClient(args.server)
     except ConnectionError as e:
         print(f"traj2action run: error: {e}", file=sys.stderr)
         return 2
     print(f"[run] server metadata: {json.dumps(client.metadata)}", file=sys.stderr)
+    # Chunks execute at the rate the policy was trained at; a server that does not say (a stock openpi
+    # server) gets the device config's rate.
+    hz = float(client.metadata.get("control_hz") or cfg.control_hz)
+    cfg = dataclasses.replace(cfg, control_hz=hz, sim=dataclasses.replace(cfg.sim, control_hz=hz))
+    loop = LoopConfig(
+        control_hz=hz,
+        execute_steps=args.execute_steps,
+        max_steps=args.max_steps,
+        realtime=realtime,
+        policy_timeout_s=args.policy_timeout,
+    )
+    robot = make_robot(cfg, task=args.task if sim else None)
     try:
         robot.connect()
     except HARDWARE_ERRORS as e:

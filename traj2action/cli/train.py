@@ -20,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: traj2action train --preset sim --robot data/pwb_robot --human data/pwb_human "
-        "--variant traj2action --out runs/pwb_t2a optim.lr=3e-4 data.human_ratio=0.5",
+        "--variant traj2action --out runs/pwb_t2a optim.lr=3e-4 data.human_batch_size=16",
     )
     p.add_argument("--preset", default="sim", help="training preset (pi0, sim, sim-state, tiny)")
     p.add_argument(
@@ -40,14 +40,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def build_config(args: argparse.Namespace):
     from traj2action.config import override
-    from traj2action.train.config import TRAIN_PRESETS, with_variant
+    from traj2action.train.config import TRAIN_PRESETS, with_data_clock, with_variant
 
     cfg = TRAIN_PRESETS[args.preset]
     if args.variant:
         cfg = with_variant(cfg, args.variant)
     extra = [f"steps={args.steps}"] if args.steps is not None else []
     extra += [f"seed={args.seed}"] if args.seed is not None else []
-    return override(cfg, [*args.overrides, *extra]).validate()
+    return with_data_clock(override(cfg, [*args.overrides, *extra])).validate()
 
 
 def _run(args: argparse.Namespace) -> int:

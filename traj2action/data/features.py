@@ -43,11 +43,7 @@ def robot_features(
         "names": list(TRAJECTORY_NAMES),
     }
     if environment_state_dim:
-        feats[C.ENVIRONMENT_STATE] = {
-            "dtype": "float32",
-            "shape": [int(environment_state_dim)],
-            "names": None,
-        }
+        feats[C.ENVIRONMENT_STATE] = _environment_state(environment_state_dim)
     feats[C.ACTION] = {"dtype": "float32", "shape": [C.ACTION_DIM], "names": list(ACTION_NAMES)}
     feats.update(copy.deepcopy(dict(extra or {})))
     return feats
@@ -58,8 +54,10 @@ def human_features(
     cameras: Iterable[str] = C.CAMERAS,
     extra_cameras: Iterable[str] = (),
     extra: Mapping[str, Any] | None = None,
+    environment_state_dim: int | None = None,
 ) -> dict[str, Any]:
-    """Features of a human dataset: cameras (+ extra static views), trajectory state (3); no action.
+    """Features of a human dataset: cameras (+ extra static views), trajectory state (3), optionally the
+    scene's state in the robot's layout (simulated sessions); no action.
 
     ``extra`` adds features, e.g. ``{"observation.hand.keypoints_3d": {"dtype": "float32", "shape": [21, 3],
     "names": None}}``.
@@ -70,8 +68,14 @@ def human_features(
         "shape": [C.TRAJECTORY_DIM],
         "names": list(TRAJECTORY_NAMES),
     }
+    if environment_state_dim:
+        feats[C.ENVIRONMENT_STATE] = _environment_state(environment_state_dim)
     feats.update(copy.deepcopy(dict(extra or {})))
     return feats
+
+
+def _environment_state(dim: int) -> dict[str, Any]:
+    return {"dtype": "float32", "shape": [int(dim)], "names": None}
 
 
 def normalise_features(features: Mapping[str, Any], where: Any = None) -> dict[str, Any]:

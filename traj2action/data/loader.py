@@ -2,11 +2,15 @@
 
 One sample (``docs/architecture.md``, "training samples"): images of the configured cameras at
 ``image_size`` with their masks, ``observation.state`` (zeros for human rows),
-``observation.trajectory_state``, optionally ``observation.environment_state``, the action chunk
-(``chunk_size`` actions ``a_t .. a_{t+H-1}`` at the robot dataset's fps; zeros and all-padded for human
-rows), the trajectory chunk (positions at ``t+s, t+2s, .., t+Hs`` with stride ``s = dataset fps /
-trajectory fps``), ``action_is_pad`` / ``trajectory_is_pad`` (a chunk running past the episode end repeats
-the last value), ``has_action``, ``task`` and ``embodiment``. Values are raw (not normalised).
+``observation.trajectory_state``, optionally ``observation.environment_state`` (human rows too, when their
+dataset records it), the trajectory chunk (positions at ``t+s, t+2s, .., t+Hs`` with stride
+``s = dataset fps / trajectory fps``), the action chunk (robot rows: ``H`` actions at the robot
+*trajectory's* rate, action ``k`` moving the robot from frame ``t+ks`` to ``t+(k+1)s``, so it ends exactly
+at trajectory point ``k``; at stride 1 the recorded actions, otherwise recomputed between the kept frames
+as ``traj2action dataset resample`` does; zeros and all-padded for human rows), ``action_is_pad`` /
+``trajectory_is_pad``, ``has_action``, ``task`` and ``embodiment``. A chunk running past the episode end
+holds still: trajectory points repeat the last position, actions are a zero motion with the last gripper
+command (DESIGN.md, padding in time). Values are raw (not normalised).
 
 Mixing: with ``human_ratio = r`` every draw picks a human sample with probability ``r`` (a
 ``WeightedRandomSampler`` over all frames, seeded), so ``r`` is the *expected* fraction of human samples
@@ -29,6 +33,7 @@ from traj2action.config import frozen
 
 from .errors import DatasetError
 from .reader import Dataset
+from .resample import interval_actions
 from .transforms import image_to_model
 
 
@@ -40,7 +45,6 @@ class LoaderConfig:
     human_trajectory_fps: float = 30.0
     robot_trajectory_fps: float = 10.0
     human_ratio: float | None = None  # expected fraction of human samples; None: uniform over all frames
-    robot_fps: float | None = None  # required fps of robot datasets (actions); None: theirs, all equal
     images: bool = True  # False: state-only samples (no image keys)
     use_environment_state: bool = True  # include observation.environment_state when a dataset has it
     batch_size: int = 32
@@ -76,7 +80,6 @@ class TrajectoryDataset(torch.utils.data.Dataset):
         if len(tf) != len(self.datasets):
             raise ValueError(f"{len(tf)} trajectory fps for {len(self.datasets)} datasets")
         self.strides: list[int] = []
-        robot_fps = cfg.robot_fps
         env_dim = None
         for ds, fps in zip(self.datasets, tf, strict=True):
             info = ds.root / "meta/info.json"
@@ -88,24 +91,15 @@ class TrajectoryDataset(torch.utils.data.Dataset):
                 for k in (C.STATE, C.ACTION):
                     if k not in ds.features:
                         raise DatasetError(info, k, "a robot dataset needs state and action")
-                if robot_fps is None:
-                    robot_fps = ds.fps
-                elif abs(ds.fps - robot_fps) > 1e-6:
+            if cfg.use_environment_state and C.ENVIRONMENT_STATE in ds.features:
+                d = int(np.prod(ds.features[C.ENVIRONMENT_STATE]["shape"]))
+                if env_dim is not None and d != env_dim:
                     raise DatasetError(
                         info,
-                        "fps",
-                        f"robot dataset at {ds.fps:g} fps mixed with robot data at {robot_fps:g} fps: actions must "
-                        f"share one rate (resample with `traj2action dataset resample SRC DST --fps {robot_fps:g}`)",
+                        C.ENVIRONMENT_STATE,
+                        f"dimension {d} differs from another dataset's {env_dim}",
                     )
-                if cfg.use_environment_state and C.ENVIRONMENT_STATE in ds.features:
-                    d = int(np.prod(ds.features[C.ENVIRONMENT_STATE]["shape"]))
-                    if env_dim is not None and d != env_dim:
-                        raise DatasetError(
-                            info,
-                            C.ENVIRONMENT_STATE,
-                            f"dimension {d} differs from another dataset's {env_dim}",
-                        )
-                    env_dim = d
+                env_dim = d
             fps = fps or (cfg.robot_trajectory_fps if ds.embodiment == "robot" else cfg.human_trajectory_fps)
             stride = ds.fps / fps
             if fps > ds.fps + 1e-6 or abs(stride - round(stride)) > 1e-6:
@@ -116,7 +110,6 @@ class TrajectoryDataset(torch.utils.data.Dataset):
                 )
             self.strides.append(round(stride))
         self.env_dim = env_dim
-        self.robot_fps = robot_fps
         self._offsets = np.cumsum([0] + [ds.num_frames for ds in self.datasets])
         self._ends = [
             ds.episode_bounds()[:, 1] if ds.num_episodes else np.zeros(0, np.int64) for ds in self.datasets
@@ -180,10 +173,18 @@ class TrajectoryDataset(torch.utils.data.Dataset):
         out[C.TRAJECTORY_IS_PAD] = ti > n - 1
         out[C.TRAJECTORY] = traj_col[a + np.minimum(ti, n - 1)].astype(np.float32)
         if ds.embodiment == "robot":
-            out[C.STATE] = ds.column(C.STATE)[a + t].astype(np.float32)
-            ai = t + np.arange(h)
-            out[C.ACTION_IS_PAD] = ai > n - 1
-            out[C.ACTION] = ds.column(C.ACTION)[a + np.minimum(ai, n - 1)].astype(np.float32)
+            state = ds.column(C.STATE)
+            out[C.STATE] = state[a + t].astype(np.float32)
+            frames = t + s * np.arange(h)  # action k starts at frame t + ks and ends at trajectory point k
+            out[C.ACTION_IS_PAD] = frames > n - 1
+            kept = np.minimum(frames, n - 1)
+            actions = ds.column(C.ACTION)[a:b]
+            if s == 1:
+                out[C.ACTION] = actions[kept].astype(np.float32)
+                out[C.ACTION][out[C.ACTION_IS_PAD], :6] = 0.0  # hold still, last gripper command
+                out[C.ACTION][out[C.ACTION_IS_PAD], 6] = actions[n - 1, 6]
+            else:
+                out[C.ACTION] = interval_actions(state[a:b], actions, kept, s)
             out[C.HAS_ACTION] = True
         else:
             out[C.STATE] = np.zeros(C.STATE_DIM, np.float32)
@@ -191,11 +192,11 @@ class TrajectoryDataset(torch.utils.data.Dataset):
             out[C.ACTION] = np.zeros((h, C.ACTION_DIM), np.float32)
             out[C.HAS_ACTION] = False
         if self.env_dim is not None:
-            if C.ENVIRONMENT_STATE in ds.features and ds.embodiment == "robot":
+            if C.ENVIRONMENT_STATE in ds.features:
                 out[C.ENVIRONMENT_STATE] = (
                     ds.column(C.ENVIRONMENT_STATE)[a + t].reshape(-1).astype(np.float32)
                 )
-            else:
+            else:  # a human session without a scene state (real recordings): image models only, see train.data
                 out[C.ENVIRONMENT_STATE] = np.zeros(self.env_dim, np.float32)
         out[C.TASK] = self._tasks[d][e]
         out["embodiment"] = ds.embodiment

@@ -30,15 +30,24 @@ from .writer import DatasetWriter
 _AUTO = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 
+def interval_actions(state: np.ndarray, action: np.ndarray, frames: np.ndarray, stride: int) -> np.ndarray:
+    """(len(frames), 7) actions moving one episode's robot from each frame to ``frame + stride``.
+
+    state (L, 8), action (L, 7) of the episode at its own fps; frames: indices in ``0..L-1``. The target
+    is clamped to the last frame, so from the last frame the motion is zero and the gripper command is
+    the last one recorded: the "hold still" of a chunk that runs past the episode end.
+    """
+    n = len(state)
+    target = np.minimum(frames + stride, n - 1)
+    out = np.zeros((len(frames), C.ACTION_DIM), np.float64)
+    out[:, :6] = pose_delta(state[frames, :3], state[frames, 3:7], state[target, :3], state[target, 3:7])
+    out[:, 6] = action[np.minimum(frames + stride - 1, n - 1), 6]
+    return out.astype(np.float32)
+
+
 def resample_actions(state: np.ndarray, action: np.ndarray, stride: int) -> np.ndarray:
     """Actions at the kept frames ``0, stride, ..`` of one episode, from its (L, 8) states and (L, 7) actions."""
-    n = len(state)
-    kept = np.arange(0, n, stride)
-    target = np.minimum(kept + stride, n - 1)
-    out = np.zeros((len(kept), C.ACTION_DIM), np.float64)
-    out[:, :6] = pose_delta(state[kept, :3], state[kept, 3:7], state[target, :3], state[target, 3:7])
-    out[:, 6] = action[np.minimum(kept + stride - 1, n - 1), 6]
-    return out.astype(np.float32)
+    return interval_actions(state, action, np.arange(0, len(state), stride), stride)
 
 
 def resample_dataset(

@@ -83,7 +83,7 @@ def write_synthetic(
     if embodiment == "robot":
         feats = robot_features(image_size, cameras, environment_state_dim)
     else:
-        feats = human_features(image_size, cameras)
+        feats = human_features(image_size, cameras, environment_state_dim=environment_state_dim)
     with DatasetWriter.create(
         root,
         fps=fps,
@@ -106,7 +106,7 @@ def write_synthetic(
                     frame[f"{C.IMAGE_PREFIX}{cam}"] = synthetic_image(
                         ep[C.TRAJECTORY_STATE][i], image_size, 60 * j
                     )
-                if env is not None and embodiment == "robot":
+                if env is not None:
                     frame[C.ENVIRONMENT_STATE] = env[i]
                 w.add_frame(frame)
             task = tasks[e % len(tasks)]

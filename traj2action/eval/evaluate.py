@@ -31,13 +31,15 @@ class EvalConfig:
     trials: int = NUM_CONFIGS  # the first ``trials`` of the task's fixed configurations
     first_config: int = 0
     configs: tuple[int, ...] | None = None  # explicit configuration indices (overrides trials/first_config)
+    # Which fixed set: "eval" (reported numbers) or "val" (held out for choosing scales and settings).
+    split: str = "eval"
     # Where trial k starts the arm: "random" draws a start pose from the demonstrations' start box with
     # seed START_SEED + k (fixed per trial, inside the training distribution); "home" uses the env's home
     # pose, which the scripted demonstrations never start from.
     start: Literal["random", "home"] = "random"
     execute_steps: int = 10  # actions executed from each predicted chunk
     max_steps: int | None = None  # actions per trial; None: the task's time limit at control_hz
-    control_hz: float = 30.0
+    control_hz: float | None = None  # None: the rate the checkpoint was trained at (its model.control_hz)
     seed: int = 0  # trial k samples its flow-matching noise from seed + k
     videos: int = 3  # record the first ``videos`` trials
     video_camera: str = "left"
@@ -47,6 +49,10 @@ class EvalConfig:
 
 
 def trial_indices(cfg: EvalConfig) -> list[int]:
+    from traj2action.sim.tasks import SPLITS
+
+    if cfg.split not in SPLITS:
+        raise ValueError(f"unknown configuration split {cfg.split!r}; splits: {', '.join(SPLITS)}")
     if cfg.configs is not None:
         bad = [k for k in cfg.configs if not 0 <= k < NUM_CONFIGS]
         if bad or not cfg.configs:
@@ -101,11 +107,11 @@ def run_trials(
         raise ValueError(
             "run_trials needs EvalConfig.max_steps (evaluate_checkpoint fills in the task's limit)"
         )
-    loop = LoopConfig(
-        control_hz=cfg.control_hz, execute_steps=cfg.execute_steps, max_steps=cfg.max_steps, realtime=False
-    )
+    # Not paced (realtime=False): the simulated robot steps at the rate it was built with.
+    rate = {"control_hz": cfg.control_hz} if cfg.control_hz else {}
+    loop = LoopConfig(execute_steps=cfg.execute_steps, max_steps=cfg.max_steps, realtime=False, **rate)
     indices = trial_indices(cfg)
-    reset_options = reset_options or (lambda k: sim_reset_options(k, cfg.start))
+    reset_options = reset_options or (lambda k: sim_reset_options(k, cfg.start, cfg.split))
     rows, records, videos = [], [], {}
     bar = tqdm(indices, desc=f"eval {task}", unit="trial", disable=not progress, dynamic_ncols=True)
     successes = 0
@@ -127,11 +133,13 @@ def run_trials(
     return rows, records, videos
 
 
-def sim_reset_options(k: int, start: str) -> dict[str, Any]:
-    """Reset options of fixed configuration ``k`` for the simulated robot."""
+def sim_reset_options(k: int, start: str, split: str = "eval") -> dict[str, Any]:
+    """Reset options of fixed configuration ``k`` of ``split`` for the simulated robot (the validation
+    split also draws its start poses from other seeds)."""
     if start == "home":
-        return {"config_index": k, "start": "home"}
-    return {"config_index": k, "start": "random", "seed": START_SEED + k}
+        return {"config_index": k, "start": "home", "split": split}
+    seed = START_SEED + k + (NUM_CONFIGS if split == "val" else 0)
+    return {"config_index": k, "start": "random", "seed": seed, "split": split}
 
 
 def summary_of(rows: Sequence[Mapping[str, Any]], metric: str) -> dict[str, Any]:
@@ -157,7 +165,7 @@ def check_trained_for(task: str, trained_tasks: Sequence[str] | None, source: st
     if not trained_tasks:
         return
     t = get_task(task)
-    prompts = sorted({t.text(c) for c in eval_configs(task)})
+    prompts = sorted({t.text(c) for c in eval_configs(task)})  # both splits share the prompts
     if not set(prompts) & set(trained_tasks):
         raise ValueError(
             f"{source} was trained on tasks {sorted(trained_tasks)}, not on task {task!r} "
@@ -189,13 +197,15 @@ def evaluate_checkpoint(
     cfg = cfg or EvalConfig()
     path = ck.resolve_checkpoint(Path(checkpoint))
     sim_task = get_task(task)  # unknown names fail here, listing the tasks
-    if cfg.max_steps is None:
-        cfg = dataclasses.replace(cfg, max_steps=round(sim_task.max_seconds * cfg.control_hz))
-    trial_indices(cfg)  # a bad trial range fails before anything is loaded
+    trial_indices(cfg)  # a bad trial range or split fails before anything is loaded
     summary_in = ck.load_data_summary(path)
     check_trained_for(task, summary_in.get("tasks"), str(path))
     policy = load_policy(path)
     mcfg = policy.cfg
+    if cfg.control_hz is None:  # chunks execute at the rate they were trained at (DESIGN.md, clocks)
+        cfg = dataclasses.replace(cfg, control_hz=mcfg.control_hz)
+    if cfg.max_steps is None:
+        cfg = dataclasses.replace(cfg, max_steps=round(sim_task.max_seconds * cfg.control_hz))
     robot = (make_robot or make_sim_robot)(task, mcfg.vision.image_size, cfg.control_hz)
     fn = ModelPolicy(policy, InferenceConfig())
     metric = task_metric(task)

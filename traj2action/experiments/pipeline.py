@@ -204,6 +204,11 @@ def result_row(run_dir: Path, spec: RunSpec, report: dict[str, Any]) -> dict[str
         "score": s["score"],
         "ci95": s["score_ci95"],
         "trials": s["trials"],
+        # per trial: success, or waypoints reached (task progress); pooled over seeds by the runner
+        "per_trial": [
+            (r.get("waypoints") or 0) if s["metric"] == "task_progress" else bool(r["success"])
+            for r in report.get("trials", [])
+        ],
         "command": info.get("command"),
         "spec": dataclasses.asdict(spec),
     }

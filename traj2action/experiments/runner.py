@@ -84,6 +84,58 @@ def markdown_table(suite: str, rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def pooled_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows of the same ``label`` and task trained from several seeds, pooled: the score over all their
+    trials with its 95% interval, each seed's score, and the seed spread (max - min)."""
+    from traj2action.eval.metrics import summarise
+
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["label"], r["task"]), []).append(r)
+    out = []
+    for (label, task), rs in groups.items():
+        if len({r.get("seed") for r in rs}) < 2 or not all(r.get("per_trial") for r in rs):
+            continue
+        metric = rs[0]["metric"]
+        trials = [v for r in rs for v in r["per_trial"]]
+        waypoints = trials if metric == "task_progress" else None
+        s = summarise(metric, [v >= 8 if metric == "task_progress" else v for v in trials], waypoints)
+        scores = [r["score"] for r in rs]
+        out.append(
+            {
+                "label": label,
+                "task": task,
+                "variant": rs[0]["variant"],
+                "seeds": [r.get("seed") for r in rs],
+                "seed_scores": scores,
+                "seed_spread": max(scores) - min(scores),
+                "score": s["score"],
+                "ci95": s["score_ci95"],
+                "trials": s["trials"],
+            }
+        )
+    return out
+
+
+def pooled_table(pooled: list[dict[str, Any]]) -> str:
+    head = ["label", "variant", "task", "seeds", "per seed", "pooled (95% CI)", "trials", "seed spread"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for p in pooled:
+        lo, hi = p["ci95"]
+        cells = [
+            p["label"],
+            p["variant"],
+            p["task"].upper(),
+            ",".join(str(x) for x in p["seeds"]),
+            " / ".join(f"{100 * v:.0f}" for v in p["seed_scores"]),
+            f"{100 * p['score']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]",
+            str(p["trials"]),
+            f"{100 * p['seed_spread']:.0f}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def plot_suite(path: Path, suite: str, rows: list[dict[str, Any]]) -> None:
     """Scores with 95% intervals, ours and the paper's where it reports one: success against human demos for
     ``scaling``, the human x robot fps grid for ``fps``, one bar per run otherwise."""
@@ -193,11 +245,14 @@ def run_suite(
         if suite == "substitution":
             row["collect_reset_min"] = collection_minutes(run)
         rows.append(row)
+    pooled = pooled_rows(rows)
     result = {"suite": suite, "scale": scale, "scale_settings": SCALES[scale].__dict__, "rows": rows}
-    result["wall_s"] = time.monotonic() - t0
+    result.update(pooled=pooled, wall_s=time.monotonic() - t0)
     out.mkdir(parents=True, exist_ok=True)  # a suite whose runs are all shared has no folder of its own yet
     (out / "results.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
     table = markdown_table(suite, rows)
+    if pooled:
+        table += "\n\nPooled over seeds (same data, one training seed each):\n\n" + pooled_table(pooled)
     (out / "table.md").write_text(table + "\n")
     plot_suite(out / "plot.png", suite, rows)
     if results_md is not None:

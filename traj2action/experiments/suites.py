@@ -207,7 +207,73 @@ def suite_zero_shot(scale: SuiteScale) -> list[RunSpec]:
     ]
 
 
+FIDELITY_SEEDS = (0, 1, 2)
+# Each departure from the method that config can still express, undone on its own (seed 0): the fixes'
+# leave-one-out ablations. The two-clock setting and human rows without a scene are no longer expressible.
+FIDELITY_ABLATIONS = {
+    "ratio_mixing": ("data.mixing=ratio",),  # half of each batch human: fewer robot rows than the baseline
+    "no_padding_loss": ("model.loss_on_padding=false",),
+    "public_masks": (  # the public code's attention and random mask
+        "model.robot_state_attends_trajectory_state=true",
+        "model.action_attends_trajectory_state=true",
+        "model.mask_per_batch=true",
+    ),
+    "no_prefix_drop": ("model.traj_to_action_mask_prob=0",),
+}
+
+
+def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
+    """Does the trajectory expert help once the pipeline follows the method? PWB (the task learned at this
+    scale), baseline / trajectory expert robot-only / + human data over ``FIDELITY_SEEDS`` on the same data,
+    then the leave-one-out ablations of the fixes (issue 14)."""
+    task = "pwb"
+    robot = [_data(task, "robot", scale.robot_demos, scale)]
+    human = [_data(task, "human", scale.human_demos, scale)]
+    runs = []
+    for seed in FIDELITY_SEEDS:
+        kw = {"seed": seed, "tags": (("seed", seed),)}
+        runs += [
+            _run(scale, f"{task}_baseline_s{seed}", "baseline_pi0", "baseline", task, robot, **kw),
+            _run(
+                scale,
+                f"{task}_traj_robot_s{seed}",
+                "traj_expert_robot_only",
+                "traj2action",
+                task,
+                robot,
+                **kw,
+            ),
+            _run(
+                scale,
+                f"{task}_traj_human_s{seed}",
+                "traj_expert_with_human",
+                "traj2action",
+                task,
+                robot,
+                human,
+                **kw,
+            ),
+        ]
+    for name, overrides in FIDELITY_ABLATIONS.items():
+        runs.append(
+            _run(
+                scale,
+                f"{task}_traj_human_{name}",
+                f"ablation_{name}",
+                "traj2action",
+                task,
+                robot,
+                human,
+                overrides=overrides,
+                seed=0,
+                tags=(("seed", 0),),
+            )
+        )
+    return runs
+
+
 SUITES: dict[str, Callable[[SuiteScale], list[RunSpec]]] = {
+    "fidelity": suite_fidelity,
     "main": suite_main,
     "scaling": suite_scaling,
     "substitution": suite_substitution,

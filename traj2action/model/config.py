@@ -82,11 +82,22 @@ class ModelConfig:
     time_offset: float = 0.001
     min_period: float = 4e-3
     max_period: float = 4.0
-    # Training masks. The public implementation draws the random mask once per batch and lets the robot-
-    # state token attend the trajectory-state token; both are off by default (DESIGN.md section 4).
+    # Training masks. The public implementation draws the random mask once per batch and lets the action
+    # side (S and A) attend the trajectory-state token; all off by default (DESIGN.md section 4).
     traj_to_action_mask_prob: float = 0.2
     mask_per_batch: bool = False
     robot_state_attends_trajectory_state: bool = False
+    action_attends_trajectory_state: bool = False
+    # Loss. L = trajectory_loss_weight * L_traj + action_loss_weight * L_action (the public code's 32-dim
+    # padded mean comes to about 3:7). Padded steps (a chunk past the episode end, holding still) are
+    # supervised unless loss_on_padding is off: the action expert sees the plan's padded points in training
+    # and must see learned ones at sampling (DESIGN.md, padding in time).
+    trajectory_loss_weight: float = 1.0
+    action_loss_weight: float = 1.0
+    loss_on_padding: bool = True
+    # The rate (Hz) the action chunk executes at: the robot trajectory's fps it was trained on (the trainer
+    # sets it from data.robot_trajectory_fps); evaluation, ``run`` and ``serve`` execute at this rate.
+    control_hz: float = 10.0
     freeze_vision: bool = False
 
     @property
@@ -115,6 +126,12 @@ class ModelConfig:
             raise ConfigError("trajectory_dim exceeds max_trajectory_dim")
         if not 0.0 <= self.traj_to_action_mask_prob <= 1.0:
             raise ConfigError("traj_to_action_mask_prob must be in [0, 1]")
+        for name in ("trajectory_loss_weight", "action_loss_weight"):
+            w = getattr(self, name)
+            if not 0.0 <= w < float("inf"):
+                raise ConfigError(f"{name} must be finite and >= 0, got {w}")
+        if not 0.0 < self.control_hz < float("inf"):
+            raise ConfigError(f"control_hz must be finite and > 0, got {self.control_hz}")
         if self.tokenizer == "paligemma" and self.tokenizer_path is None:
             raise ConfigError(
                 "tokenizer=paligemma needs tokenizer_path (a local directory with tokenizer.json)"

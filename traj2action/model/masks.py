@@ -26,10 +26,13 @@ BLOCK_TABLE = torch.tensor(
 )
 
 
-def block_table(robot_state_attends_trajectory_state: bool = False) -> Tensor:
-    """(5, 5) bool; the option reproduces the public implementation, where S also sees S'."""
+def block_table(
+    robot_state_attends_trajectory_state: bool = False, action_attends_trajectory_state: bool = False
+) -> Tensor:
+    """(5, 5) bool; the options reproduce the public implementation, where S and A also see S'."""
     table = BLOCK_TABLE.clone()
     table[S, S_TRAJ] = robot_state_attends_trajectory_state
+    table[A, S_TRAJ] = action_attends_trajectory_state
     return table
 
 

@@ -81,7 +81,9 @@ class Traj2ActionPolicy(nn.Module):
             self.trajectory_expert = GemmaStack(cfg.expert)
         if cfg.has_trajectory_expert:
             self.trajectory_head = FlowHead(cfg.max_trajectory_dim, cfg.max_trajectory_dim, w_exp, *periods)
-        self.table = block_table(cfg.robot_state_attends_trajectory_state)
+        self.table = block_table(
+            cfg.robot_state_attends_trajectory_state, cfg.action_attends_trajectory_state
+        )
         init_weights(self)
 
     # ----- inputs -------------------------------------------------------------------------------------
@@ -252,7 +254,8 @@ class Traj2ActionPolicy(nn.Module):
     # ----- training -----------------------------------------------------------------------------------
 
     def compute_loss(self, batch: Mapping) -> dict[str, Tensor]:
-        """Flow-matching loss over real dims and steps; the action part only on rows with actions."""
+        """Flow-matching loss over real dims (and, by default, all steps, padded ones holding still); the
+        action part only on rows with actions (human rows never train the action expert)."""
         cfg, dev = self.cfg, self._device()
         b = _batch_size(batch)
         has_action = _get(batch, C.HAS_ACTION, dev).bool().reshape(b)
@@ -271,7 +274,14 @@ class Traj2ActionPolicy(nn.Module):
         action_loss = _masked_mse(v_act, noise_act - act, act_valid)
         zero = action_loss.new_zeros(())
         traj_loss = _masked_mse(v_traj, noise_traj - traj, traj_valid) if v_traj is not None else zero
-        return {"loss": traj_loss + action_loss, "trajectory_loss": traj_loss, "action_loss": action_loss}
+        loss = cfg.trajectory_loss_weight * traj_loss + cfg.action_loss_weight * action_loss
+        return {"loss": loss, "trajectory_loss": traj_loss, "action_loss": action_loss}
+
+    def _steps(self, batch: Mapping, pad_key: str, b: int, dev) -> Tensor:
+        """(B, H) bool: the steps the loss counts; padded ones too unless ``loss_on_padding`` is off."""
+        if self.cfg.loss_on_padding:
+            return torch.ones(b, self.cfg.chunk, dtype=torch.bool, device=dev)
+        return ~_get(batch, pad_key, dev).bool().reshape(b, self.cfg.chunk)
 
     def _action_target(self, batch: Mapping, has_action: Tensor, b: int, dev) -> tuple[Tensor, Tensor]:
         """Normalised, padded action chunk and its validity per (step, dim).
@@ -282,7 +292,7 @@ class Traj2ActionPolicy(nn.Module):
         """
         cfg, h = self.cfg, self.cfg.chunk
         act = _chunk(batch, C.ACTION, h, cfg.action_dim, b, dev)
-        step_ok = ~_get(batch, C.ACTION_IS_PAD, dev).bool().reshape(b, h) & has_action[:, None]
+        step_ok = self._steps(batch, C.ACTION_IS_PAD, b, dev) & has_action[:, None]
         dim_ok = torch.zeros(b, h, cfg.max_action_dim, dtype=torch.bool, device=dev)
         dim_ok[..., : cfg.action_dim] = True
         act = self._norm(C.ACTION, act)
@@ -294,7 +304,7 @@ class Traj2ActionPolicy(nn.Module):
             human = self._norm(C.ACTION, human) * (torch.arange(cfg.action_dim, device=dev) < 3)
             human_rows = ~has_action
             act = torch.where(human_rows[:, None, None], human, act)
-            human_ok = ~_get(batch, C.TRAJECTORY_IS_PAD, dev).bool().reshape(b, h) & human_rows[:, None]
+            human_ok = self._steps(batch, C.TRAJECTORY_IS_PAD, b, dev) & human_rows[:, None]
             step_ok = step_ok | human_ok
             dim_ok[..., 3 : cfg.action_dim] &= ~human_rows[:, None, None]
         return _pad(act, cfg.max_action_dim), dim_ok & step_ok[..., None]
@@ -302,7 +312,7 @@ class Traj2ActionPolicy(nn.Module):
     def _trajectory_target(self, batch: Mapping, b: int, dev) -> tuple[Tensor, Tensor]:
         cfg, h = self.cfg, self.cfg.chunk
         traj = self._norm(C.TRAJECTORY, _chunk(batch, C.TRAJECTORY, h, cfg.trajectory_dim, b, dev))
-        step_ok = ~_get(batch, C.TRAJECTORY_IS_PAD, dev).bool().reshape(b, h)
+        step_ok = self._steps(batch, C.TRAJECTORY_IS_PAD, b, dev)
         dim_ok = torch.zeros(b, h, cfg.max_trajectory_dim, dtype=torch.bool, device=dev)
         dim_ok[..., : cfg.trajectory_dim] = True
         return _pad(traj, cfg.max_trajectory_dim), dim_ok & step_ok[..., None]

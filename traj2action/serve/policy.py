@@ -43,6 +43,7 @@ def metadata(model_cfg: Any, source: str) -> dict[str, Any]:
         "checkpoint": source,
         "variant": model_cfg.variant,
         "action_horizon": model_cfg.chunk,
+        "control_hz": model_cfg.control_hz,  # the rate the chunk's actions execute at (training rate)
         "action_dim": model_cfg.action_dim,
         "trajectory_dim": model_cfg.trajectory_dim,
         "state_dim": model_cfg.state_dim,

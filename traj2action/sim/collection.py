@@ -2,7 +2,7 @@
 
 Robot episodes store the left and wrist cameras, the state, the endpoint, the object poses and the action
 ``a_t = (pose_delta(EE_t, EE_{t+1}), gripper command_t)``. Human episodes store the left and hand ("ego")
-cameras, the endpoint, the 21 3D keypoints, the top / side_left / side_right views, and the keypoints
+cameras, the endpoint, the object poses relative to it (the robot's layout), the 21 3D keypoints, the top / side_left / side_right views, and the keypoints
 projected into every static camera; ``meta/cameras.json`` holds those cameras' intrinsics and extrinsics.
 Failed attempts are discarded and counted.
 """
@@ -39,8 +39,8 @@ CAMERAS_META = "meta/cameras.json"
 # Bumped whenever the simulation records different demonstrations for the same seed; the experiment
 # pipeline recollects datasets of an older version (2: the servo closes each period's pose error; 3: the
 # state quaternion keeps the sign of constants.STATE_QUAT_REFERENCE's hemisphere; 4: environment-state
-# positions are relative to the endpoint).
-SIM_VERSION = 4
+# positions are relative to the endpoint; 5: human episodes record the environment state too).
+SIM_VERSION = 5
 RESET_BASE_S = {"robot": 8.0, "human": 0.6}
 RESET_PER_OBJECT_S = {"robot": 6.0, "human": 1.5}
 
@@ -62,7 +62,13 @@ def _features(env: SimEnv, image_size: int) -> dict:
     extra = {HAND_KEYPOINTS_3D: {"dtype": "float32", "shape": [21, 3], "names": None}}
     for cam in STATIC_CAMERAS:
         extra[f"{KEYPOINTS_2D_PREFIX}{cam}"] = {"dtype": "float32", "shape": [21, 2], "names": None}
-    return human_features(image_size, CAMERAS, extra_cameras=HUMAN_EXTRA_CAMERAS, extra=extra)
+    return human_features(
+        image_size,
+        CAMERAS,
+        extra_cameras=HUMAN_EXTRA_CAMERAS,
+        extra=extra,
+        environment_state_dim=env.environment_state_dim,
+    )
 
 
 def _run_episode(env: SimEnv, seed: int, tray: str | None) -> tuple[list[dict], list[float], dict]:
@@ -109,6 +115,7 @@ def _human_rows(frames: list[dict], cameras: dict) -> list[dict]:
         kp = obs[HAND_KEYPOINTS_3D]
         row = {f"{IMAGE_PREFIX}{c}": obs[f"{IMAGE_PREFIX}{c}"] for c in (*CAMERAS, *HUMAN_EXTRA_CAMERAS)}
         row[TRAJECTORY_STATE] = obs[TRAJECTORY_STATE]
+        row[ENVIRONMENT_STATE] = obs[ENVIRONMENT_STATE]  # the robot's layout, relative to the hand's endpoint
         row[HAND_KEYPOINTS_3D] = kp
         for cam in STATIC_CAMERAS:
             row[f"{KEYPOINTS_2D_PREFIX}{cam}"] = project(kp.astype(np.float64), cameras[cam]).astype(

@@ -90,7 +90,7 @@ class SimEnv(gym.Env):
         self._renderer: mujoco.Renderer | None = None
         self._rng = np.random.default_rng()
         self.config: EpisodeConfig | None = None
-        self._eval_configs: list[EpisodeConfig] | None = None
+        self._eval_configs: dict[str, list[EpisodeConfig]] = {}  # fixed configurations by split
         self.observation_space = gym.spaces.Dict(self._space())
         self.action_space = gym.spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float64)
 
@@ -147,7 +147,8 @@ class SimEnv(gym.Env):
 
     # -- gym API -------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Start an episode on ``options["config_index"]`` (0..49), ``options["config"]``, or a sampled one.
+        """Start an episode on ``options["config_index"]`` (0..49, of ``options["split"]``: "eval" or the
+        held-out "val" set), ``options["config"]``, or a sampled one.
 
         Evaluation configurations start the agent at its home pose; sampled ones start it uniformly in a
         Cartesian box (override with ``options["start"] = "home" | "random"``). ``options["tray"]``
@@ -161,9 +162,10 @@ class SimEnv(gym.Env):
             cfg = options["config"]
         elif options.get("config_index") is not None:
             k = int(options["config_index"])
-            if self._eval_configs is None:
-                self._eval_configs = self.task.eval_configs()
-            configs = self._eval_configs
+            split = options.get("split", "eval")
+            if split not in self._eval_configs:
+                self._eval_configs[split] = self.task.eval_configs(split)
+            configs = self._eval_configs[split]
             if not 0 <= k < len(configs):
                 raise ValueError(f"config_index must be in 0..{len(configs) - 1}, got {k}")
             cfg = configs[k]

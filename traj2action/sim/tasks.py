@@ -18,6 +18,15 @@ from traj2action.config import frozen
 from traj2action.constants import TASKS as TASK_IDS
 
 EVAL_SEED = 20250417  # the 50 evaluation configurations of every task derive from this and the task id
+# Two fixed sets of 50 per task: "eval" (the reported numbers) and "val" (held out for choosing scales and
+# settings; never report on it, never tune on "eval").
+SPLITS = ("eval", "val")
+
+
+def _split_rng(split: str, task_id: int) -> np.random.Generator:
+    if split not in SPLITS:
+        raise ValueError(f"unknown configuration split {split!r}; splits: {', '.join(SPLITS)}")
+    return np.random.default_rng([EVAL_SEED, task_id] + ([1] if split == "val" else []))
 NUM_EVAL_CONFIGS = 50
 TRAYS = ("yellow", "blue")
 
@@ -108,8 +117,8 @@ class Task(abc.ABC):
     def plan(self, cfg: EpisodeConfig) -> tuple[Pick, ...]:
         """The demonstrator's pick-and-place steps."""
 
-    def eval_configs(self) -> list[EpisodeConfig]:
-        rng = np.random.default_rng([EVAL_SEED, TASK_IDS.index(self.name)])
+    def eval_configs(self, split: str = "eval") -> list[EpisodeConfig]:
+        rng = _split_rng(split, TASK_IDS.index(self.name))
         return [_with_index(self.sample(rng), i) for i in range(NUM_EVAL_CONFIGS)]
 
     @property
@@ -252,9 +261,9 @@ class PickTomatoTray(Task):
         target = tray or TRAYS[int(rng.integers(2))]
         return EpisodeConfig(task=self.name, index=-1, poses=poses, tray=target, distractor=distractor)
 
-    def eval_configs(self):
+    def eval_configs(self, split: str = "eval"):
         """24 position triplets x both prompts, then one triplet with a distractor, x both prompts."""
-        rng = np.random.default_rng([EVAL_SEED, TASK_IDS.index(self.name)])
+        rng = _split_rng(split, TASK_IDS.index(self.name))
         triplets = [self._triplet(rng, False) for _ in range(self.num_triplets)] + [self._triplet(rng, True)]
         out = []
         for t, poses in enumerate(triplets):
@@ -432,6 +441,6 @@ def get_task(name: str) -> Task:
     return _TASKS[key]
 
 
-def eval_configs(task: str) -> list[EpisodeConfig]:
-    """The 50 fixed evaluation configurations of a task (seeded; identical on every machine)."""
-    return get_task(task).eval_configs()
+def eval_configs(task: str, split: str = "eval") -> list[EpisodeConfig]:
+    """The 50 fixed configurations of a task's ``split`` (seeded; identical on every machine)."""
+    return get_task(task).eval_configs(split)

@@ -38,12 +38,21 @@ class ScheduleConfig:
 @frozen
 class DataConfig:
     """How the training mixture is drawn. Image size, cameras, chunk length and whether images or the
-    environment state are loaded follow the model config, so they cannot disagree with it."""
+    environment state are loaded follow the model config, so they cannot disagree with it.
 
-    human_ratio: float | None = None  # expected fraction of human samples; None: uniform over all frames
-    human_trajectory_fps: float = 30.0  # the paper's best setting: human 30 fps, robot 10 fps
+    Mixing (``docs/training.md``): ``beside`` (the default, and the experiments' rule) draws a full batch of
+    ``batch_size`` robot rows every step and adds ``human_batch_size`` human rows beside it, so a variant
+    with human data sees exactly the robot rows the baseline sees; ``ratio`` draws ``batch_size`` rows of
+    which a fraction ``human_ratio`` is human in expectation (``None``: uniform over all frames).
+    """
+
+    mixing: Literal["beside", "ratio"] = "beside"
+    human_batch_size: int | None = None  # beside: human rows per step; None: as many as batch_size
+    human_ratio: float | None = None  # ratio: expected fraction of human rows; None: uniform over frames
+    # The paper's best setting: human 30 fps, robot 10 fps. Robot actions are taken at the robot
+    # trajectory's rate (recomputed between kept frames), so action k and trajectory point k coincide.
+    human_trajectory_fps: float = 30.0
     robot_trajectory_fps: float = 10.0
-    robot_fps: float | None = None  # required action rate of robot datasets; None: theirs (all equal)
     cache_mb: float = 512  # decoded-frame cache per dataset per worker
 
 
@@ -78,8 +87,27 @@ class TrainConfig:
             )
         if self.optim.lr <= 0 or self.schedule.min_lr < 0 or self.schedule.min_lr > self.optim.lr:
             raise ConfigError("need optim.lr > 0 and 0 <= schedule.min_lr <= optim.lr")
+        if self.data.mixing not in ("beside", "ratio"):
+            raise ConfigError(f"data.mixing must be 'beside' or 'ratio', got {self.data.mixing!r}")
         if self.data.human_ratio is not None and not 0.0 <= self.data.human_ratio <= 1.0:
             raise ConfigError(f"data.human_ratio must be in [0, 1], got {self.data.human_ratio}")
+        if self.data.mixing == "beside" and self.data.human_ratio is not None:
+            raise ConfigError(
+                "data.human_ratio applies to data.mixing=ratio; with beside set data.human_batch_size"
+            )
+        if self.data.human_batch_size is not None and (
+            self.data.mixing != "beside" or self.data.human_batch_size < 1
+        ):
+            raise ConfigError("data.human_batch_size must be >= 1 and needs data.mixing=beside")
+        if abs(self.model.control_hz - self.data.robot_trajectory_fps) > 1e-9:
+            raise ConfigError(
+                f"model.control_hz={self.model.control_hz:g} must equal data.robot_trajectory_fps="
+                f"{self.data.robot_trajectory_fps:g}: actions execute at the rate they were trained at "
+                "(traj2action.train.config.with_data_clock sets it)"
+            )
+        for name in ("human_trajectory_fps", "robot_trajectory_fps"):
+            if not getattr(self.data, name) > 0:
+                raise ConfigError(f"data.{name} must be > 0, got {getattr(self.data, name)}")
         unknown = set(self.log_with) - {"tensorboard", "wandb"}
         if unknown:
             raise ConfigError(f"log_with: unknown trackers {sorted(unknown)}; known: tensorboard, wandb")
@@ -96,6 +124,14 @@ RESUMABLE_FIELDS = (
     "num_workers",
     "torch_threads",
 )
+
+
+def with_data_clock(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` with the model's action rate set to the robot trajectory's fps (DESIGN.md, clocks): the
+    checkpoint then tells evaluation, ``run`` and ``serve`` the rate its chunks execute at."""
+    return dataclasses.replace(
+        cfg, model=dataclasses.replace(cfg.model, control_hz=cfg.data.robot_trajectory_fps)
+    )
 
 
 def with_variant(cfg: TrainConfig, variant: str) -> TrainConfig:

@@ -17,19 +17,27 @@ from traj2action import constants as C
 from traj2action.model.config import ModelConfig
 
 from .config import TrainConfig
+from .sampler import Mixture
 
 
 @dataclasses.dataclass
 class TrainingData:
     dataset: TorchDataset  # index -> one sample (docs/architecture.md, sample table)
-    weights: torch.Tensor  # (N,) sampling weight per index (encodes the human/robot mixing ratio)
+    pools: tuple[torch.Tensor, ...]  # (N,) sampling weights per pool: one (ratio mixing) or (robot, human)
     stats: dict[str, dict[str, list[float]]]  # JSON-able normalisation stats
     summary: dict[str, Any]  # {"datasets": [...], "tasks": [...], sizes}: recorded with the run
     collate: Callable[[list[dict[str, Any]]], dict[str, Any]] = default_collate
 
     def __post_init__(self):
-        if len(self.weights) != len(self.dataset):
-            raise ValueError(f"{len(self.weights)} sampling weights for {len(self.dataset)} samples")
+        for w in self.pools:
+            if len(w) != len(self.dataset):
+                raise ValueError(f"{len(w)} sampling weights for {len(self.dataset)} samples")
+
+    def mixture(self, cfg: TrainConfig) -> Mixture:
+        """Rows per step: ``batch_size`` from one pool, or a full robot batch with the human rows beside it."""
+        if len(self.pools) == 1:
+            return Mixture(self.pools, (cfg.batch_size,))
+        return Mixture(self.pools, (cfg.batch_size, cfg.data.human_batch_size or cfg.batch_size))
 
 
 def _open(path: str | Path, cache_mb: float):
@@ -64,12 +72,23 @@ def check_datasets(model: ModelConfig, robot: Sequence, human: Sequence) -> None
                     f"{where}: none of the model's cameras {list(model.cameras)} is in the dataset "
                     f"(it has {ds.camera_keys or 'no cameras'})"
                 )
-            if role != "robot":
-                continue
-            for key, dim in ((C.STATE, model.state_dim), (C.ACTION, model.action_dim)):
-                shape = ds.features[key]["shape"] if key in ds.features else None
-                if shape != [dim]:
-                    raise ValueError(f"{where}: feature {key!r} has shape {shape}, the model expects [{dim}]")
+            if role == "robot":
+                for key, dim in ((C.STATE, model.state_dim), (C.ACTION, model.action_dim)):
+                    shape = ds.features[key]["shape"] if key in ds.features else None
+                    if shape != [dim]:
+                        raise ValueError(
+                            f"{where}: feature {key!r} has shape {shape}, the model expects [{dim}]"
+                        )
+            elif C.ENVIRONMENT_STATE not in ds.features and model.environment_state_dim:
+                if model.use_images:
+                    continue  # its rows carry images; the environment-state tokens get zeros
+                # A state preset's prefix *is* the environment state: human rows without one would teach
+                # the trajectory expert to plan blind (DESIGN.md section 3; docs/training.md).
+                raise ValueError(
+                    f"{where}: a state-only model (no images) needs {C.ENVIRONMENT_STATE!r} in every dataset; "
+                    "this human dataset has none (real human sessions record no scene state): train an "
+                    "image preset on real human data"
+                )
             if model.environment_state_dim:
                 ft = ds.features.get(C.ENVIRONMENT_STATE)
                 dim = int(np.prod(ft["shape"])) if ft else None
@@ -81,19 +100,19 @@ def check_datasets(model: ModelConfig, robot: Sequence, human: Sequence) -> None
 
 
 def fit_environment_state_dim(cfg: TrainConfig, robot: Sequence[str | Path]) -> TrainConfig:
-    """Size the model's environment-state input from the robot datasets (it differs per task: 7 numbers
-    per object). Only for models that read it; datasets that disagree are left to :func:`check_datasets`."""
+    """The model's input sizes that follow the data: a model that reads the environment state is sized from
+    the robot datasets (it differs per task: 7 numbers per object; datasets that disagree are left to
+    :func:`check_datasets`)."""
     from traj2action.data.reader import load_info
 
-    if cfg.model.environment_state_dim <= 0:
-        return cfg
-    dims = set()
-    for root in robot:
-        ft = load_info(root).get("features", {}).get(C.ENVIRONMENT_STATE)
-        dims.add(int(np.prod(ft["shape"])) if ft else 0)
-    if len(dims) != 1 or 0 in dims:
-        return cfg
-    model = dataclasses.replace(cfg.model, environment_state_dim=dims.pop())
+    model = cfg.model
+    if model.environment_state_dim > 0:
+        dims = set()
+        for root in robot:
+            ft = load_info(root).get("features", {}).get(C.ENVIRONMENT_STATE)
+            dims.add(int(np.prod(ft["shape"])) if ft else 0)
+        if len(dims) == 1 and 0 not in dims:
+            model = dataclasses.replace(model, environment_state_dim=dims.pop())
     return dataclasses.replace(cfg, model=model)
 
 
@@ -109,7 +128,6 @@ def loader_config(cfg: TrainConfig):
         human_trajectory_fps=cfg.data.human_trajectory_fps,
         robot_trajectory_fps=cfg.data.robot_trajectory_fps,
         human_ratio=cfg.data.human_ratio,
-        robot_fps=cfg.data.robot_fps,
         images=m.use_images,
         use_environment_state=m.environment_state_dim > 0,
         cache_mb=cfg.data.cache_mb,
@@ -129,7 +147,7 @@ def build_training_data(
     check_datasets(cfg.model, robot_ds, human_ds)
     datasets = robot_ds + human_ds
     samples = TrajectoryDataset(datasets, loader_config(cfg))
-    weights = torch.as_tensor(samples.sample_weights(cfg.data.human_ratio), dtype=torch.float64)
+    pools = mixing_pools(cfg, samples)
     stats = compute_stats(datasets).to_dict()
     tasks = sorted({t for ds in datasets for t in ds.tasks})
     summary = {
@@ -148,4 +166,19 @@ def build_training_data(
         "human_episodes": sum(ds.num_episodes for ds in human_ds),
         "samples": len(samples),
     }
-    return TrainingData(samples, weights, stats, summary)
+    if len(pools) == 2:
+        summary["rows_per_step"] = {
+            "robot": cfg.batch_size,
+            "human": cfg.data.human_batch_size or cfg.batch_size,
+        }
+    summary["robot_action_fps"] = cfg.data.robot_trajectory_fps
+    return TrainingData(samples, pools, stats, summary)
+
+
+def mixing_pools(cfg: TrainConfig, samples) -> tuple[torch.Tensor, ...]:
+    """The sampling pools of ``cfg.data.mixing`` over ``samples`` (a TrajectoryDataset): robot and human
+    frames (``beside``, when there is human data), or one pool weighted by ``human_ratio``."""
+    human = torch.as_tensor(samples.is_human)
+    if cfg.data.mixing == "ratio" or not human.any():
+        return (torch.as_tensor(samples.sample_weights(cfg.data.human_ratio), dtype=torch.float64),)
+    return ((~human).double(), human.double())

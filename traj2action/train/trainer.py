@@ -150,9 +150,11 @@ def train(
     accelerator = Accelerator(mixed_precision=cfg.mixed_precision, **kwargs)
     main = accelerator.is_main_process
     world = accelerator.num_processes
-    if cfg.batch_size % (cfg.grad_accum * world):
+    mixture = data.mixture(cfg)
+    rows = mixture.batch_size  # rows per step: batch_size, plus the human rows beside it
+    if rows % (cfg.grad_accum * world):
         raise ConfigError(
-            f"batch_size={cfg.batch_size} must be divisible by grad_accum={cfg.grad_accum} x processes={world}"
+            f"a step's {rows} rows must be divisible by grad_accum={cfg.grad_accum} x processes={world}"
         )
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -189,8 +191,7 @@ def train(
     model, optimizer = accelerator.prepare(_Loss(policy), optimizer)
 
     sampler = StepBatchSampler(
-        data.weights,
-        cfg.batch_size,
+        mixture,
         cfg.seed,
         start_step=start,
         grad_accum=cfg.grad_accum,
@@ -228,7 +229,7 @@ def train(
     def save(step: int) -> Path:
         training_state = {
             "step": step,
-            "samples_seen": step * cfg.batch_size,
+            "samples_seen": step * rows,
             "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(),
             "rng": [rng_state()],
@@ -290,7 +291,7 @@ def train(
             raise FloatingPointError(
                 f"loss is {sums['loss']} at step {step + 1}; last good checkpoint: {ckpt_path}"
             )
-        window_samples += cfg.batch_size
+        window_samples += rows
         done = step + 1
         last = {**sums, "lr": lr, **({"grad_norm": grad_norm} if grad_norm is not None else {})}
         if done % cfg.log_every == 0 or done == cfg.steps:
