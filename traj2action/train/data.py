@@ -57,46 +57,48 @@ def check_datasets(model: ModelConfig, robot: Sequence, human: Sequence) -> None
         )
     for role, datasets in (("robot", robot), ("human", human)):
         for ds in datasets:
-            where = ds.root / "meta/info.json"
-            if ds.embodiment != role:
-                flag = "--human" if ds.embodiment == "human" else "--robot"
-                raise ValueError(
-                    f"{ds.root} is a {ds.embodiment} dataset but was passed as {role} data; use {flag}"
-                )
-            if ds.num_frames == 0 or ds.num_episodes == 0:
-                raise ValueError(f"{ds.root}: the dataset is empty (no episodes)")
-            if C.TRAJECTORY_STATE not in ds.features:
-                raise ValueError(f"{where}: feature {C.TRAJECTORY_STATE!r} is missing")
-            if model.use_images and not any(f"{C.IMAGE_PREFIX}{c}" in ds.camera_keys for c in model.cameras):
-                raise ValueError(
-                    f"{where}: none of the model's cameras {list(model.cameras)} is in the dataset "
-                    f"(it has {ds.camera_keys or 'no cameras'})"
-                )
-            if role == "robot":
-                for key, dim in ((C.STATE, model.state_dim), (C.ACTION, model.action_dim)):
-                    shape = ds.features[key]["shape"] if key in ds.features else None
-                    if shape != [dim]:
-                        raise ValueError(
-                            f"{where}: feature {key!r} has shape {shape}, the model expects [{dim}]"
-                        )
-            elif C.ENVIRONMENT_STATE not in ds.features and model.environment_state_dim:
-                if model.use_images:
-                    continue  # its rows carry images; the environment-state tokens get zeros
-                # A state preset's prefix *is* the environment state: human rows without one would teach
-                # the trajectory expert to plan blind (DESIGN.md section 3; docs/training.md).
-                raise ValueError(
-                    f"{where}: a state-only model (no images) needs {C.ENVIRONMENT_STATE!r} in every dataset; "
-                    "this human dataset has none (real human sessions record no scene state): train an "
-                    "image preset on real human data"
-                )
-            if model.environment_state_dim:
-                ft = ds.features.get(C.ENVIRONMENT_STATE)
-                dim = int(np.prod(ft["shape"])) if ft else None
-                if dim != model.environment_state_dim:
-                    raise ValueError(
-                        f"{where}: feature {C.ENVIRONMENT_STATE!r} has {dim or 'no'} dims, the model expects "
-                        f"{model.environment_state_dim} (set model.environment_state_dim, or use an image preset)"
-                    )
+            check_dataset(model, ds, role)
+
+
+def check_dataset(model: ModelConfig, ds, role: str) -> None:
+    """One dataset against the model, for the role it is used in ("robot" or "human"); raises ValueError
+    naming the file and the field."""
+    where = ds.root / "meta/info.json"
+    if ds.embodiment != role:
+        flag = "--human" if ds.embodiment == "human" else "--robot"
+        raise ValueError(f"{ds.root} is a {ds.embodiment} dataset but was passed as {role} data; use {flag}")
+    if ds.num_frames == 0 or ds.num_episodes == 0:
+        raise ValueError(f"{ds.root}: the dataset is empty (no episodes)")
+    if C.TRAJECTORY_STATE not in ds.features:
+        raise ValueError(f"{where}: feature {C.TRAJECTORY_STATE!r} is missing")
+    if model.use_images and not any(f"{C.IMAGE_PREFIX}{c}" in ds.camera_keys for c in model.cameras):
+        raise ValueError(
+            f"{where}: none of the model's cameras {list(model.cameras)} is in the dataset "
+            f"(it has {ds.camera_keys or 'no cameras'})"
+        )
+    if role == "robot":
+        for key, dim in ((C.STATE, model.state_dim), (C.ACTION, model.action_dim)):
+            shape = ds.features[key]["shape"] if key in ds.features else None
+            if shape != [dim]:
+                raise ValueError(f"{where}: feature {key!r} has shape {shape}, the model expects [{dim}]")
+    elif C.ENVIRONMENT_STATE not in ds.features and model.environment_state_dim:
+        if model.use_images:
+            return  # its rows carry images; the environment-state tokens get zeros
+        # A state preset's prefix *is* the environment state: human rows without one would teach
+        # the trajectory expert to plan blind (DESIGN.md section 3; docs/training.md).
+        raise ValueError(
+            f"{where}: a state-only model (no images) needs {C.ENVIRONMENT_STATE!r} in every dataset; "
+            "this human dataset has none (real human sessions record no scene state): train an "
+            "image preset on real human data"
+        )
+    if model.environment_state_dim:
+        ft = ds.features.get(C.ENVIRONMENT_STATE)
+        dim = int(np.prod(ft["shape"])) if ft else None
+        if dim != model.environment_state_dim:
+            raise ValueError(
+                f"{where}: feature {C.ENVIRONMENT_STATE!r} has {dim or 'no'} dims, the model expects "
+                f"{model.environment_state_dim} (set model.environment_state_dim, or use an image preset)"
+            )
 
 
 def fit_environment_state_dim(cfg: TrainConfig, robot: Sequence[str | Path]) -> TrainConfig:
