@@ -406,3 +406,25 @@ def test_overfitting_a_handful_of_samples_drives_both_losses_near_zero():
         assert (out["trajectory"] - batch[C.TRAJECTORY]).pow(2).mean() < 0.2
     finally:
         torch.set_num_threads(threads)
+
+
+def test_cpu_training_attention_equals_sdpa_with_grouped_heads_and_a_mask():
+    """The grouped-matmul attention the CPU trains with is SDPA's (values and gradients); without
+    gradients it is SDPA itself."""
+    import torch.nn.functional as F
+
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(3, 4, 7, 8, generator=g, requires_grad=True)
+    k = torch.randn(3, 2, 9, 8, generator=g, requires_grad=True)
+    v = torch.randn(3, 2, 9, 8, generator=g, requires_grad=True)
+    allowed = torch.rand(3, 7, 9, generator=g) > 0.4
+    allowed[..., 0] = True
+    bias = backbone.additive_mask(allowed, torch.float32)
+    ours = backbone.attention(q, k, v, bias)
+    ref = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, enable_gqa=True)
+    torch.testing.assert_close(ours, ref, atol=1e-5, rtol=1e-5)
+    w = torch.randn(ref.shape, generator=g)
+    grads = torch.autograd.grad((ours * w).sum(), (q, k, v))
+    ref_grads = torch.autograd.grad((ref * w).sum(), (q, k, v))
+    for a, b in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)

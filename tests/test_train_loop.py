@@ -180,3 +180,12 @@ def test_truncated_checkpoint_is_refused(tmp_path):
         ck.resolve_checkpoint(path)
     with pytest.raises(ck.CheckpointError, match="not a checkpoint"):
         ck.resolve_checkpoint(tmp_path)
+
+
+@pytest.mark.slow
+def test_compiled_training_matches_eager(tmp_path):
+    """``compile=true`` trains the same model: the same losses, to float32 rounding, over a few steps."""
+    eager = train(_cfg("steps=3"), tmp_path / "eager", _data(), progress=False)
+    compiled = train(_cfg("steps=3", "compile=true"), tmp_path / "compiled", _data(), progress=False)
+    for key in ("loss", "trajectory_loss", "action_loss"):
+        assert compiled.last_losses[key] == pytest.approx(eager.last_losses[key], rel=1e-4), key

@@ -25,7 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="eval",
         help="eval: the 50 reported configurations; val: 50 held-out ones, for choosing scales and settings",
     )
-    p.add_argument("--control-hz", type=float, help="execution rate (default: the checkpoint's training rate)")
+    p.add_argument(
+        "--control-hz", type=float, help="execution rate (default: the checkpoint's training rate)"
+    )
     p.add_argument("--out", type=Path, help="output folder (default: CHECKPOINT/eval_TASK)")
     p.add_argument("--execute-steps", type=int, default=10, help="actions executed per predicted chunk")
     p.add_argument("--max-steps", type=int, help="actions per trial (default: the task's time limit)")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import sys
+import textwrap
 import time
 from pathlib import Path
 from typing import Any
@@ -33,11 +34,14 @@ SCALES = {
         trials=20,
         image_size=96,
         # One torch thread: on this shared 2-core machine it trains >10x faster than two (docs/training.md).
+        # Human rows beside the full robot batch, half as many (the fidelity suite's rule, docs/results.md).
         overrides=(
             "save_every=300",
             "schedule.warmup_steps=50",
             "schedule.decay_steps=600",
             "torch_threads=1",
+            "compile=true",
+            "data.human_batch_size=16",
         ),
     ),
     "tiny": DemoScale(
@@ -87,13 +91,18 @@ def demo_runs(scale: DemoScale, seed: int = 0) -> list[RunSpec]:
 def format_table(rows: list[dict[str, Any]]) -> str:
     head = f"{'variant':<12} {'robot':>5} {'human':>5} {'steps':>5} {'train min':>9} {'score':>7}  95% CI"
     lines = [head, "-" * len(head)]
+    footer = (
+        f"One training seed and {rows[0]['trials']} trials per row: PWB success moves 10-30 points between "
+        "seeds, so this table shows the pipeline working, not which variant is better. The comparison over "
+        "3 seeds and 50 trials is docs/results.md, 'Fidelity' (traj2action experiment fidelity)."
+    )
     for r in rows:
         lo, hi = r["ci95"]
         lines.append(
             f"{r['variant']:<12} {r['robot_demos']:>5} {r['human_demos']:>5} {r['steps']:>5} "
             f"{r['train_min']:>9.1f} {100 * r['score']:>6.1f}%  [{100 * lo:.0f}, {100 * hi:.0f}]"
         )
-    return "\n".join(lines)
+    return "\n".join([*lines, "", textwrap.fill(footer, 110)])
 
 
 def plot_demo(path: Path, rows: list[dict[str, Any]], run_dirs: list[Path]) -> None:

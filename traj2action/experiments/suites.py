@@ -34,7 +34,7 @@ SCALES = {
         steps=1500,
         trials=50,
         image_size=96,
-        overrides=("save_every=500", "schedule.decay_steps=1500", "torch_threads=1"),
+        overrides=("save_every=500", "schedule.decay_steps=1500", "torch_threads=1", "compile=true"),
         curve_task="pwb",  # the one task these from-scratch state policies learn at 30 robot demos
     ),
     # Smoke test of the suite definitions.
@@ -222,6 +222,11 @@ FIDELITY_ABLATIONS = {
 }
 
 
+# Human rows beside each step's full robot batch: half as many as robot rows (32 + 32 rows train at ~1.8 s a
+# step on this CPU); every run with human data sees exactly the baseline's robot rows either way.
+FIDELITY_HUMAN_ROWS = ("data.human_batch_size=16",)
+
+
 def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
     """Does the trajectory expert help once the pipeline follows the method? PWB (the task learned at this
     scale), baseline / trajectory expert robot-only / + human data over ``FIDELITY_SEEDS`` on the same data,
@@ -251,10 +256,12 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
                 task,
                 robot,
                 human,
+                overrides=FIDELITY_HUMAN_ROWS,
                 **kw,
             ),
         ]
     for name, overrides in FIDELITY_ABLATIONS.items():
+        extra = () if name == "ratio_mixing" else FIDELITY_HUMAN_ROWS
         runs.append(
             _run(
                 scale,
@@ -264,7 +271,7 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
                 task,
                 robot,
                 human,
-                overrides=overrides,
+                overrides=(*extra, *overrides),
                 seed=0,
                 tags=(("seed", 0),),
             )

@@ -25,6 +25,24 @@ def additive_mask(mask: Tensor, dtype: torch.dtype) -> Tensor:
     return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill(~mask, float("-inf"))[:, None]
 
 
+def attention(q: Tensor, k: Tensor, v: Tensor, bias: Tensor) -> Tensor:
+    """Grouped-query attention: q (B, H, Lq, D), k and v (B, KV, Lk, D), additive bias (B, 1, Lq, Lk) ->
+    (B, H, Lq, D); query head i reads KV head i // (H / KV), softmax in float32, scale 1 / sqrt(D).
+
+    Training on CPU runs it as two grouped matmuls (each KV head's queries in one, no expanded keys): at
+    the ``sim-state`` training shapes SDPA's CPU kernels take 2.3-2.8x as long forward + backward
+    (docs/training.md). Without gradients (sampling) and on GPUs, SDPA's fused kernels are faster.
+    """
+    if q.device.type != "cpu" or not torch.is_grad_enabled():
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=bias, enable_gqa=True)
+    b, h, lq, d = q.shape
+    kv, lk = k.shape[1], k.shape[2]
+    g = h // kv
+    s = torch.matmul(q.reshape(b, kv, g * lq, d), k.transpose(-1, -2)).view(b, h, lq, lk)
+    p = torch.softmax(s.float() * d**-0.5 + bias, dim=-1).to(v.dtype)
+    return torch.matmul(p.view(b, kv, g * lq, lk), v).view(b, h, lq, d)
+
+
 def mot_forward(
     stacks: list[GemmaStack],
     xs: list[Tensor],
@@ -60,7 +78,7 @@ def mot_forward(
             v = torch.cat([past[i][1].to(v.dtype), v], dim=2)
         if attn_bias is None:
             attn_bias = additive_mask(mask, q.dtype)
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_bias, enable_gqa=True)
+        a = attention(q, k, v, attn_bias)
         a = a.transpose(1, 2).reshape(b, q.shape[2], cfg.num_heads * cfg.head_dim)
         outs = []
         for layer, x, a_i in zip(layers, xs, a.split(lengths, dim=1), strict=True):
@@ -184,7 +202,7 @@ def stacked_forward(
         q, kk = rope(q, cos, sin), rope(kk, cos, sin)
         kk = torch.cat([past[i][0].to(dtype), kk], dim=2)
         v = torch.cat([past[i][1].to(dtype), v], dim=2)
-        a = F.scaled_dot_product_attention(q, kk, v, attn_mask=attn_bias, enable_gqa=True)  # (B, H, kL, D)
+        a = attention(q, kk, v, attn_bias)  # (B, H, kL, D)
         a = a.transpose(1, 2).reshape(b, k, n, -1)  # (B, k, L, H D)
         for j, p in enumerate(st.o[i]):
             x[j] += p(a[:, j].reshape(b * n, -1))

@@ -27,6 +27,8 @@ def _split_rng(split: str, task_id: int) -> np.random.Generator:
     if split not in SPLITS:
         raise ValueError(f"unknown configuration split {split!r}; splits: {', '.join(SPLITS)}")
     return np.random.default_rng([EVAL_SEED, task_id] + ([1] if split == "val" else []))
+
+
 NUM_EVAL_CONFIGS = 50
 TRAYS = ("yellow", "blue")
 

@@ -188,7 +188,15 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         set_rng_state(state["rng"][min(accelerator.process_index, len(state["rng"]) - 1)])
-    model, optimizer = accelerator.prepare(_Loss(policy), optimizer)
+    loss_module = _Loss(policy)
+    if cfg.compile:  # forward and backward through torch.compile (inductor); the first steps compile
+        import torch._inductor.config as inductor_config
+
+        # The flow-matching noise and times then come from torch's generator as in eager mode, so a
+        # compiled run draws the same samples (and resumes as exactly) as an eager one.
+        inductor_config.fallback_random = True
+        loss_module.forward = torch.compile(loss_module.forward, dynamic=False)
+    model, optimizer = accelerator.prepare(loss_module, optimizer)
 
     sampler = StepBatchSampler(
         mixture,
