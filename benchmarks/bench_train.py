@@ -2,8 +2,10 @@
 
 Measures, in one run: (1) dense matmul GFLOP/s in the preset's dtype (bf16 under autocast, else fp32);
 (2) the model's FLOPs per training sample (forward + backward, counted by torch's FLOP counter);
-(3) optimiser steps on a fixed in-memory batch (the model's own speed) and (4) steps through the real
-data loader on a generated dataset (what a run sees, video decoding included). Reports medians.
+(3) optimiser steps on a fixed in-memory batch (the model's own speed), eager and, with ``--compile``,
+through ``torch.compile`` (the ``compile=true`` training path, after its compile time) and (4) steps through
+the real data loader on a generated dataset (what a run sees, video decoding included). Reports medians;
+a batch is ``batch_size`` robot rows plus the human rows beside them (``data.human_batch_size``).
 """
 
 from __future__ import annotations
@@ -28,6 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-fp32", action="store_true", help="skip the fp32 comparison of a bf16 preset")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument(
+        "--human-batch-size", type=int, help="human rows beside the robot rows (default: the preset's)"
+    )
+    p.add_argument("--compile", action="store_true", help="also time the torch.compile training path")
 
 
 def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
@@ -52,12 +58,13 @@ def flops_per_sample(policy, batch, batch_size: int, autocast: bool) -> float:
     return counter.get_total_flops() / batch_size
 
 
-def _timed_steps(policy, optimizer, batches, autocast: bool) -> list[float]:
+def _timed_steps(policy, optimizer, batches, autocast: bool, loss_fn=None) -> list[float]:
+    loss_fn = loss_fn or policy.compute_loss
     times = []
     for batch in batches:
         t0 = time.perf_counter()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-            loss = policy.compute_loss(batch)["loss"]
+            loss = loss_fn(batch)["loss"]
         loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
@@ -81,6 +88,8 @@ def run(args: argparse.Namespace) -> dict:
     cfg = with_variant(TRAIN_PRESETS[args.preset], args.variant)
     if args.batch_size:
         cfg = override(cfg, [f"batch_size={args.batch_size}"])
+    if args.human_batch_size:
+        cfg = override(cfg, [f"data.human_batch_size={args.human_batch_size}"])
     m = cfg.model
     autocast = cfg.mixed_precision == "bf16"
     dtype = torch.bfloat16 if autocast else torch.float32
@@ -97,25 +106,44 @@ def run(args: argparse.Namespace) -> dict:
             environment_state_dim=env_dim,
         )
         human = write_synthetic(
-            Path(tmp) / "human", "human", episodes=4, length=80, image_size=m.vision.image_size, seed=1
+            Path(tmp) / "human",
+            "human",
+            episodes=4,
+            length=80,
+            image_size=m.vision.image_size,
+            environment_state_dim=env_dim,
+            seed=1,
         )
         cfg = fit_environment_state_dim(cfg, [robot])
         data = build_training_data(cfg, [robot], [human] if m.variant != "baseline" else [])
         torch.manual_seed(0)
         policy = build_policy(cfg.model, data.stats)
         optimizer = build_optimizer(list(policy.parameters()), cfg.optim)
+        mixture = data.mixture(cfg)
+        rows = mixture.batch_size
         loader = DataLoader(
             data.dataset,
-            batch_sampler=StepBatchSampler(data.weights, cfg.batch_size, seed=0),
+            batch_sampler=StepBatchSampler(mixture, seed=0),
             num_workers=cfg.num_workers,
             collate_fn=data.collate,
         )
         it = iter(loader)
         batch = next(it)
-        fps = flops_per_sample(policy, batch, cfg.batch_size, autocast)
-        print(f"[bench train] {args.steps} model steps, batch {cfg.batch_size}", file=sys.stderr)
+        fps = flops_per_sample(policy, batch, rows, autocast)
+        print(f"[bench train] {args.steps} model steps, batch {rows}", file=sys.stderr)
         _timed_steps(policy, optimizer, [batch] * 2, autocast)
         model_times = _timed_steps(policy, optimizer, [batch] * args.steps, autocast)
+        compiled_times, compile_s = [], None
+        if args.compile:
+            import torch._inductor.config as inductor_config
+
+            inductor_config.fallback_random = True
+            print("[bench train] compiling (forward + backward)", file=sys.stderr)
+            fn = torch.compile(policy.compute_loss, dynamic=False)
+            t0 = time.perf_counter()
+            _timed_steps(policy, optimizer, [batch] * 2, autocast, fn)
+            compile_s = time.perf_counter() - t0
+            compiled_times = _timed_steps(policy, optimizer, [batch] * args.steps, autocast, fn)
         fp32_times = []
         if autocast and not args.no_fp32:
             print(f"[bench train] {args.steps} model steps in fp32 for comparison", file=sys.stderr)
@@ -129,20 +157,25 @@ def run(args: argparse.Namespace) -> dict:
                 _timed_steps(policy, optimizer, [b], autocast)
                 loader_times.append(time.perf_counter() - t0)
     step_s = statistics.median(model_times)
-    samples_s = cfg.batch_size / step_s
+    samples_s = rows / step_s
     achieved = fps * samples_s / 1e9
-    fp32_samples_s = cfg.batch_size / statistics.median(fp32_times) if fp32_times else None
+    fp32_samples_s = rows / statistics.median(fp32_times) if fp32_times else None
+    compiled_s = rows / statistics.median(compiled_times) if compiled_times else None
     return {
         "preset": args.preset,
         "variant": m.variant,
         "dtype": str(dtype).removeprefix("torch."),
         "batch_size": cfg.batch_size,
+        "rows_per_step": rows,
         "threads": torch.get_num_threads(),
         "parameters_m": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
         "model_gflop_per_sample": round(fps / 1e9, 3),
         "median_step_s": round(step_s, 4),
         "samples_per_s": round(samples_s, 2),
-        "samples_per_s_with_loader": round(cfg.batch_size / statistics.median(loader_times), 2)
+        "compiled_samples_per_s": round(compiled_s, 2) if compiled_s else None,
+        "compile_speedup": round(compiled_s / samples_s, 2) if compiled_s else None,
+        "compile_warmup_s": round(compile_s, 1) if compile_s else None,
+        "samples_per_s_with_loader": round(rows / statistics.median(loader_times), 2)
         if loader_times
         else None,
         "achieved_gflop_s": round(achieved, 1),

@@ -156,3 +156,34 @@ def test_paper_figures_only_where_the_paper_reports_the_task():
     assert paper_figure("fps", {**fps_default, "task": "pwb"}, paper) is None
     assert paper_figure("scaling", {"task": "spc", "human_demos": 0, "label": "human_0"}, paper) == 37.75
     assert paper_figure("scaling", {"task": "pwb", "human_demos": 0, "label": "human_0"}, paper) is None
+
+
+def test_fidelity_suite_is_seeds_of_the_same_data_and_leave_one_out_ablations():
+    from traj2action.experiments.suites import FIDELITY_ABLATIONS, FIDELITY_SEEDS
+
+    runs = suite_runs("fidelity", "cpu")
+    main = [s for s in runs if not s.label.startswith("ablation_")]
+    assert len(main) == 3 * len(FIDELITY_SEEDS) and len(runs) == len(main) + len(FIDELITY_ABLATIONS)
+    assert {s.robot for s in runs} == {main[0].robot}  # one robot dataset for every run
+    for label in ("baseline_pi0", "traj_expert_robot_only", "traj_expert_with_human"):
+        assert sorted(s.seed for s in main if s.label == label) == list(FIDELITY_SEEDS)
+    with_human = [s for s in runs if s.human]
+    assert all("data.human_batch_size=16" in s.overrides for s in with_human if "ratio" not in s.name)
+    ratio = next(s for s in runs if s.name.endswith("ratio_mixing"))
+    assert "data.mixing=ratio" in ratio.overrides and not any("human_batch" in o for o in ratio.overrides)
+
+
+def test_seeds_are_pooled_over_their_trials():
+    from traj2action.eval.metrics import wilson_interval
+    from traj2action.experiments.runner import pooled_rows, pooled_table
+
+    base = {"task": "pwb", "variant": "baseline", "metric": "success_rate"}
+    rows = [
+        {**base, "label": "b", "seed": 0, "score": 0.75, "per_trial": [True, True, True, False]},
+        {**base, "label": "b", "seed": 1, "score": 0.25, "per_trial": [True, False, False, False]},
+        {**base, "label": "single", "seed": 0, "score": 1.0, "per_trial": [True]},
+    ]
+    (p,) = pooled_rows(rows)  # a label with one seed is not pooled
+    assert p["score"] == 0.5 and p["trials"] == 8 and p["seed_scores"] == [0.75, 0.25]
+    assert p["seed_spread"] == 0.5 and tuple(p["ci95"]) == wilson_interval(4, 8)
+    assert "75 / 25" in pooled_table([p])
