@@ -697,12 +697,12 @@ def _summary(report: Mapping[str, Any]) -> dict[str, Any]:
     if mse["plan"] and mse["noise"] is not None:
         reading.append(
             f"pure-noise trajectory tokens change the action error by {mse['noise'] / mse['plan'] - 1:+.1%} "
-            "against the policy's own plan (a large rise: the actions use the plan)"
+            "against the policy's own plan (a large rise would mean the actions use the plan)"
         )
     if mse["plan"] and mse["ground_truth"] is not None:
         reading.append(
             f"ground-truth trajectory tokens change it by {mse['ground_truth'] / mse['plan'] - 1:+.1%} "
-            "(a large drop: a better plan would give better actions)"
+            "(a large drop would mean a better plan gives better actions)"
         )
     return {
         "action_mse_plan": mse["plan"],
