@@ -225,6 +225,7 @@ FIDELITY_ABLATIONS = {
 # Human rows beside each step's full robot batch: half as many as robot rows (32 + 32 rows train at ~1.8 s a
 # step on this CPU); every run with human data sees exactly the baseline's robot rows either way.
 FIDELITY_HUMAN_ROWS = ("data.human_batch_size=16",)
+FIDELITY_SCARCE_ROBOT = 15
 
 
 def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
@@ -255,6 +256,33 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
                 "traj2action",
                 task,
                 robot,
+                human,
+                overrides=FIDELITY_HUMAN_ROWS,
+                **kw,
+            ),
+        ]
+    # Scarce robot data beside the same human data (the paper's regime, where human demos are the cheap
+    # part): half the robot demos, so the baseline is off its ceiling. Fixed before any run, not tuned.
+    scarce = [_data(task, "robot", FIDELITY_SCARCE_ROBOT, scale)]
+    for seed in FIDELITY_SEEDS:
+        kw = {"seed": seed, "tags": (("seed", seed),)}
+        runs += [
+            _run(
+                scale,
+                f"{task}_r{FIDELITY_SCARCE_ROBOT}_baseline_s{seed}",
+                "baseline_pi0_scarce",
+                "baseline",
+                task,
+                scarce,
+                **kw,
+            ),
+            _run(
+                scale,
+                f"{task}_r{FIDELITY_SCARCE_ROBOT}_traj_human_s{seed}",
+                "traj_expert_with_human_scarce",
+                "traj2action",
+                task,
+                scarce,
                 human,
                 overrides=FIDELITY_HUMAN_ROWS,
                 **kw,
