@@ -189,3 +189,13 @@ def test_compiled_training_matches_eager(tmp_path):
     compiled = train(_cfg("steps=3", "compile=true"), tmp_path / "compiled", _data(), progress=False)
     for key in ("loss", "trajectory_loss", "action_loss"):
         assert compiled.last_losses[key] == pytest.approx(eager.last_losses[key], rel=1e-4), key
+
+
+def test_a_run_of_an_older_version_is_refused_naming_its_config(tmp_path):
+    run = tmp_path / "old"
+    train(_cfg("steps=1"), run, _data(), progress=False)
+    saved = json.loads((run / "train_config.json").read_text())
+    saved["data"]["robot_fps"] = None  # a field of the two-clock versions
+    (run / "train_config.json").write_text(json.dumps(saved))
+    with pytest.raises(ConfigError, match=r"train_config\.json.*robot_fps.*another traj2action version"):
+        train(_cfg("steps=2"), run, _data(), progress=False)

@@ -72,7 +72,12 @@ def check_resume_config(run_dir: Path, cfg: TrainConfig, data_summary: Mapping[s
                 f"{run_dir} exists and is not a training run (no {ck.TRAIN_CONFIG}); choose another --out"
             )
         return
-    saved = from_dict(TrainConfig, json.loads(saved_path.read_text()))
+    try:
+        saved = from_dict(TrainConfig, json.loads(saved_path.read_text()))
+    except ConfigError as e:  # a field this version no longer has (e.g. data.robot_fps)
+        raise ConfigError(
+            f"{saved_path}: {e}; the run was made by another traj2action version, use a new --out"
+        ) from e
     changed = [d for d in diff(saved, cfg) if d.split(":")[0] not in RESUMABLE_FIELDS]
     if changed:
         raise ConfigError(
