@@ -98,7 +98,9 @@ def test_serve_cli_in_a_subprocess_with_the_stock_client(checkpoint, tmp_path):
             except OSError:
                 assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
                 time.sleep(0.3)
-        assert client.get_server_metadata()["action_horizon"] == cfg.chunk
+        meta = client.get_server_metadata()
+        assert meta["action_horizon"] == cfg.chunk
+        assert meta["control_hz"] == cfg.control_hz  # `run` executes the chunk at the training rate
         out = client.infer(obs_for(cfg))
         assert out["action"].shape == (cfg.chunk, 7) and np.all(np.isfinite(out["action"]))
     finally:
