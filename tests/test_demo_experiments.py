@@ -162,10 +162,10 @@ def test_fidelity_suite_is_seeds_of_the_same_data_and_leave_one_out_ablations():
     from traj2action.experiments.suites import FIDELITY_ABLATIONS, FIDELITY_SEEDS
 
     runs = suite_runs("fidelity", "cpu")
-    main = [s for s in runs if not s.label.startswith("ablation_") and "scarce" not in s.label]
+    main = [s for s in runs if s.label.split("_")[0] not in ("ablation", "study") and "scarce" not in s.label]
     scarce = [s for s in runs if "scarce" in s.label]
     assert len(main) == 3 * len(FIDELITY_SEEDS) and len(scarce) == 2 * len(FIDELITY_SEEDS)
-    assert len(runs) == len(main) + len(scarce) + len(FIDELITY_ABLATIONS)
+    assert len(runs) == len(main) + len(scarce) + len(FIDELITY_ABLATIONS) + 1  # + the time-lead study
     assert {s.robot for s in runs if s not in scarce} == {main[0].robot}  # one robot dataset per setting
     assert {sum(d.episodes for d in s.robot) for s in scarce} == {15}
     for label in ("baseline_pi0", "traj_expert_robot_only", "traj_expert_with_human"):

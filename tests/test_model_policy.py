@@ -428,3 +428,19 @@ def test_cpu_training_attention_equals_sdpa_with_grouped_heads_and_a_mask():
     ref_grads = torch.autograd.grad((ref * w).sum(), (q, k, v))
     for a, b in zip(grads, ref_grads, strict=True):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_a_trajectory_time_lead_lets_the_plan_run_ahead():
+    """Off by default (one t for both chunks, the paper). With a lead the trajectory chunk is less noisy
+    than the actions, clean once they reach t = lead; its loss skips rows it has no noise left to learn."""
+    policy, cfg = _policy("traj2action")
+    t = torch.tensor([1.0, 0.75, 0.5, 0.25])
+    assert torch.equal(policy.trajectory_time(t), t)
+    lead, _ = _policy("traj2action", "trajectory_time_lead=0.5")
+    torch.testing.assert_close(lead.trajectory_time(t), torch.tensor([1.0, 0.5, 0.001, 0.001]))
+    out = lead.sample(synthetic_batch(cfg, 2), noise=_noise(cfg, 2))
+    assert torch.isfinite(out["trajectory"]).all() and torch.isfinite(out["action"]).all()
+    loss = _loss(lead, synthetic_batch(cfg, 4, human_rows=1))
+    assert torch.isfinite(loss["trajectory_loss"])
+    with pytest.raises(ConfigError, match="trajectory_time_lead"):
+        _cfg("traj2action", "trajectory_time_lead=1").validate()

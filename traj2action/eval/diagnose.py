@@ -250,14 +250,15 @@ def sample_with_trajectory(
     for k in range(steps):
         tk = 1.0 + k * dt
         t = torch.full((b,), tk, device=dev)
+        tau = policy.trajectory_time(t)[:, None, None] if cfg.has_trajectory_expert else None
         if mode == "ground_truth":
-            x_traj = tk * noise_trajectory + (1 - tk) * trajectory
+            x_traj = tau * noise_trajectory + (1 - tau) * trajectory
         elif mode == "noise":
             x_traj = noise_trajectory
         v_act, v_traj = policy.velocity(observation, x_act, x_traj, t, drop)
         x_act = x_act + dt * v_act.float()
         if mode == "plan" and x_traj is not None:
-            x_traj = x_traj + dt * v_traj.float()
+            x_traj = x_traj + policy._trajectory_step(t, dt) * v_traj.float()
     out = {"action": policy._unnorm(C.ACTION, x_act[..., : cfg.action_dim])}
     if mode == "plan" and x_traj is not None:
         out["trajectory"] = policy._unnorm(C.TRAJECTORY, x_traj[..., : cfg.trajectory_dim])
@@ -386,8 +387,9 @@ def sensitivity(
     act, traj = normalised_targets(policy, batch)
     b = act.shape[0]
     na, nt = noise_action.to(dev).expand_as(act), noise_trajectory.to(dev).expand_as(traj)
-    x_act, x_traj = t * na + (1 - t) * act, t * nt + (1 - t) * traj
     tt = torch.full((b,), float(t), device=dev)
+    tau = policy.trajectory_time(tt)[:, None, None]  # t itself unless the plan runs ahead
+    x_act, x_traj = t * na + (1 - t) * act, tau * nt + (1 - tau) * traj
     drop = torch.ones(b, dtype=torch.bool, device=dev) if drop_prefix else None
     keys = set(_observation_keys(cfg))
     swapped = {k: (_roll(v) if k in keys else v) for k, v in batch.items()}

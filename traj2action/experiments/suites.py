@@ -288,6 +288,22 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
                 **kw,
             ),
         ]
+    # A study beyond the paper: the plan runs ahead of the actions in flow time (ModelConfig), to test
+    # whether shared time is why the action expert ignores the plan's content (docs/results.md).
+    runs.append(
+        _run(
+            scale,
+            f"{task}_traj_human_lead05",
+            "study_trajectory_time_lead_0.5",
+            "traj2action",
+            task,
+            robot,
+            human,
+            overrides=(*FIDELITY_HUMAN_ROWS, "model.trajectory_time_lead=0.5"),
+            seed=0,
+            tags=(("seed", 0),),
+        )
+    )
     for name, overrides in FIDELITY_ABLATIONS.items():
         extra = () if name == "ratio_mixing" else FIDELITY_HUMAN_ROWS
         runs.append(

@@ -92,6 +92,10 @@ class ModelConfig:
     # padded mean comes to about 3:7). Padded steps (a chunk past the episode end, holding still) are
     # supervised unless loss_on_padding is off: the action expert sees the plan's padded points in training
     # and must see learned ones at sampling (DESIGN.md, padding in time).
+    # Flow time of the trajectory chunk: the paper denoises both chunks with one t (0). With a lead l > 0
+    # the plan runs ahead: at action time t it is at max((t - l) / (1 - l), time_offset), clean once the
+    # actions reach t = l (a departure from the paper, for studying whether the actions follow the plan).
+    trajectory_time_lead: float = 0.0
     trajectory_loss_weight: float = 1.0
     action_loss_weight: float = 1.0
     loss_on_padding: bool = True
@@ -126,6 +130,8 @@ class ModelConfig:
             raise ConfigError("trajectory_dim exceeds max_trajectory_dim")
         if not 0.0 <= self.traj_to_action_mask_prob <= 1.0:
             raise ConfigError("traj_to_action_mask_prob must be in [0, 1]")
+        if not 0.0 <= self.trajectory_time_lead < 1.0:
+            raise ConfigError(f"trajectory_time_lead must be in [0, 1), got {self.trajectory_time_lead}")
         for name in ("trajectory_loss_weight", "action_loss_weight"):
             w = getattr(self, name)
             if not 0.0 <= w < float("inf"):

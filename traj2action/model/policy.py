@@ -193,7 +193,7 @@ class Traj2ActionPolicy(nn.Module):
         if self.cfg.has_trajectory_expert:
             head = self.trajectory_head
             s_traj = head.state_proj(traj_state.to(dtype))[:, None]
-            blocks.append(torch.cat([s_traj, head.embed(x_traj.to(dtype), t)], 1))
+            blocks.append(torch.cat([s_traj, head.embed(x_traj.to(dtype), self.trajectory_time(t))], 1))
         head = self.action_head
         blocks.append(
             torch.cat([head.state_proj(state.to(dtype))[:, None], head.embed(x_act.to(dtype), t)], 1)
@@ -220,6 +220,21 @@ class Traj2ActionPolicy(nn.Module):
             self.trajectory_head.out_proj(outs[-2][:, 1:]).float() if self.cfg.has_trajectory_expert else None
         )
         return v_act, v_traj
+
+    def trajectory_time(self, t: Tensor) -> Tensor:
+        """(B,) flow time of the trajectory chunk when the action chunk is at ``t`` (B,): ``t`` itself
+        unless ``trajectory_time_lead`` lets the plan run ahead (see ModelConfig)."""
+        lead = self.cfg.trajectory_time_lead
+        if lead == 0:
+            return t
+        return ((t - lead) / (1 - lead)).clamp(min=self.cfg.time_offset)
+
+    def _trajectory_step(self, t: Tensor, dt: float) -> Tensor | float:
+        """The trajectory's Euler step when the actions step by ``dt`` from ``t``: ``dt`` itself, or
+        (B, 1, 1) with a lead."""
+        if self.cfg.trajectory_time_lead == 0:
+            return dt
+        return (self.trajectory_time(t + dt) - self.trajectory_time(t))[:, None, None]
 
     def _drop_prefix(self, b: int, dev: torch.device) -> Tensor | None:
         """The training-time random mask: which samples' S and A rows lose the prefix."""
@@ -268,7 +283,10 @@ class Traj2ActionPolicy(nn.Module):
         if cfg.has_trajectory_expert:
             traj, traj_valid = self._trajectory_target(batch, b, dev)
             noise_traj = torch.randn_like(traj)
-            x_traj = t[:, None, None] * noise_traj + (1 - t[:, None, None]) * traj
+            tau = self.trajectory_time(t)[:, None, None]
+            x_traj = tau * noise_traj + (1 - tau) * traj
+            if cfg.trajectory_time_lead > 0:  # a plan already clean when the actions are at t <= lead
+                traj_valid = traj_valid & (t > cfg.trajectory_time_lead)[:, None, None]
 
         v_act, v_traj = self.velocity(batch, x_act, x_traj, t, self._drop_prefix(b, dev), has_action)
         action_loss = _masked_mse(v_act, noise_act - act, act_valid)
@@ -354,7 +372,7 @@ class Traj2ActionPolicy(nn.Module):
                 v_act, v_traj = step(observation, x_act, x_traj, t)
                 x_act = x_act + dt * v_act
                 if x_traj is not None:
-                    x_traj = x_traj + dt * v_traj
+                    x_traj = x_traj + self._trajectory_step(t, dt) * v_traj
         out = {"action": self._unnorm(C.ACTION, x_act[..., : cfg.action_dim])}
         if x_traj is not None:
             out["trajectory"] = self._unnorm(C.TRAJECTORY, x_traj[..., : cfg.trajectory_dim])
