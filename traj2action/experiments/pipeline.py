@@ -171,7 +171,9 @@ def ensure_evaluated(
     report_path = out / "report.json"
     if report_path.is_file():
         report = json.loads(report_path.read_text())
-        wanted = {k: v for k, v in dataclasses.asdict(cfg).items() if not (k == "max_steps" and v is None)}
+        # Fields left to evaluate_checkpoint (None) match what it filled in.
+        filled = ("max_steps", "control_hz")
+        wanted = {k: v for k, v in dataclasses.asdict(cfg).items() if not (k in filled and v is None)}
         saved = report.get("config", {})
         if all(_same(saved.get(k), v) for k, v in wanted.items()):
             return report
