@@ -49,7 +49,6 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import Dataset as TorchDataset
 from torch.utils.data import default_collate
@@ -198,21 +197,16 @@ def _batches(indices: np.ndarray, batch_size: int) -> list[np.ndarray]:
 
 
 def _device(policy) -> torch.device:
-    return next(policy.parameters()).device
-
-
-def _pad(x: Tensor, dim: int) -> Tensor:
-    return F.pad(x, (0, dim - x.shape[-1]))
+    return policy._device()
 
 
 def normalised_targets(policy, batch: Mapping) -> tuple[Tensor, Tensor | None]:
-    """Normalised, zero-padded action (B, H, max_action_dim) and trajectory (B, H, max_traj_dim) chunks."""
-    cfg, dev = policy.cfg, _device(policy)
-    act = _pad(policy._norm(C.ACTION, torch.as_tensor(batch[C.ACTION]).to(dev)), cfg.max_action_dim)
-    traj = None
-    if cfg.has_trajectory_expert:
-        raw = torch.as_tensor(batch[C.TRAJECTORY]).to(dev)
-        traj = _pad(policy._norm(C.TRAJECTORY, raw), cfg.max_trajectory_dim)
+    """Normalised, zero-padded action (B, H, max_action_dim) and trajectory (B, H, max_traj_dim) chunks:
+    the policy's own training targets for robot rows."""
+    dev = _device(policy)
+    b = torch.as_tensor(batch[C.ACTION]).shape[0]
+    act, _ = policy._action_target(batch, torch.ones(b, dtype=torch.bool, device=dev), b, dev)
+    traj = policy._trajectory_target(batch, b, dev)[0] if policy.cfg.has_trajectory_expert else None
     return act, traj
 
 

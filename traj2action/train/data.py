@@ -173,7 +173,6 @@ def build_training_data(
             "robot": cfg.batch_size,
             "human": cfg.data.human_batch_size or cfg.batch_size,
         }
-    summary["robot_action_fps"] = cfg.data.robot_trajectory_fps
     return TrainingData(samples, pools, stats, summary)
 
 

@@ -50,8 +50,8 @@ class _Loss(nn.Module):
 
 
 def _attention_kernels(device: torch.device) -> contextlib.AbstractContextManager:
-    """On CPU, attention through plain matmuls: the fused CPU kernel's backward with a mask took 40% of a
-    ``sim-state`` training step (one thread, bf16), the math path trains 15-18% faster overall."""
+    """On CPU, SDPA's math path for the attention that still calls SDPA while training (the vision
+    encoder; the expert stacks use ``model.backbone.attention``): the fused CPU kernel's backward is slower."""
     if device.type != "cpu":
         return contextlib.nullcontext()
     from torch.nn.attention import SDPBackend, sdpa_kernel
