@@ -156,3 +156,12 @@ def test_human_observation_has_keypoints():
     kp = obs["observation.hand.keypoints_3d"]
     assert kp.shape == (21, 3)
     np.testing.assert_allclose(endpoint(kp), obs[TRAJECTORY_STATE], atol=1e-5)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_validation_split_is_fixed_and_disjoint_from_evaluation(task):
+    val, again, ev = eval_configs(task, "val"), eval_configs(task, "val"), eval_configs(task)
+    assert len(val) == 50 and val == again
+    assert not {c.poses for c in val} & {c.poses for c in ev}
+    with pytest.raises(ValueError, match="unknown configuration split 'test'"):
+        eval_configs(task, "test")
