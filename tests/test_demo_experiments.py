@@ -25,6 +25,12 @@ def test_suite_definitions():
     for name in ("scaling", "substitution", "fps"):  # the curves run on the scale's task
         assert {s.eval_task for s in suite_runs(name, "cpu")} == {SCALES["cpu"].curve_task}
         assert {s.eval_task for s in suite_runs(name, "tiny")} == {"ptt"}  # the paper's
+    select = suite_runs("select", "cpu")  # scale selection: baselines only, on the validation split
+    assert {(s.variant, s.eval_split, s.human) for s in select} == {("baseline", "val", ())}
+    assert {(s.eval_task, s.robot[0].episodes) for s in select} == {
+        (t, n) for t in ("pwb", "ptt", "srp", "spc") for n in (15, 30)
+    }
+    assert all(s.eval_split == "eval" for name in SUITES if name != "select" for s in suite_runs(name, "cpu"))
     for name in SUITES:
         names = [s.name for s in suite_runs(name, "tiny")]
         assert len(names) == len(set(names))
@@ -38,7 +44,8 @@ def test_shared_runs_are_mains_runs_with_the_same_command(tmp_path):
     main = {s.name: s for s in suite_runs("main", "cpu")}
     shared = [s for name in SUITES for s in suite_runs(name, "cpu") if s.shared_with]
     task = SCALES["cpu"].curve_task
-    assert {s.name for s in shared} == {f"{task}_baseline", f"{task}_traj_robot", f"{task}_traj_human"}
+    selected = {f"{t}_baseline" for t in ("pwb", "ptt", "srp", "spc")}  # select's runs at main's scale
+    assert {s.name for s in shared} == {f"{task}_traj_robot", f"{task}_traj_human"} | selected
     for s in shared:
         assert s.shared_with == "main"
         assert train_command(s, [], [], tmp_path) == train_command(main[s.name], [], [], tmp_path)

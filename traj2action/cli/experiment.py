@@ -1,6 +1,7 @@
 """``traj2action experiment NAME``: run one of the paper's experiment suites in simulation.
 
-Suites: main, scaling, substitution, fps, zero-shot. Finished runs are skipped and unfinished ones resumed,
+Suites: select (choose the scale on validation configurations), main, scaling, substitution, fps,
+zero-shot, fidelity. Finished runs are skipped and unfinished ones resumed,
 so a suite can be completed over several sittings; ``--only`` runs a subset, ``--list`` shows the runs.
 """
 
@@ -13,7 +14,7 @@ from pathlib import Path
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("experiment", help="run a paper experiment suite (resumable)", description=__doc__)
-    p.add_argument("name", help="main, scaling, substitution, fps or zero-shot")
+    p.add_argument("name", help="select, main, scaling, substitution, fps, zero-shot or fidelity")
     p.add_argument("--scale", default="cpu", help="cpu (default) or tiny (smoke test)")
     p.add_argument("--out", type=Path, default=Path("outputs/experiments"))
     p.add_argument("--only", nargs="+", metavar="RUN", help="run only these runs of the suite")

@@ -64,6 +64,9 @@ class RunSpec:
     tags: tuple[tuple[str, object], ...] = ()  # extra table columns, e.g. (("human_fps", 30),)
     eval_task: str = "pwb"
     eval_configs: tuple[int, ...] | None = None  # explicit fixed configurations (default: the first trials)
+    # "val" scores on the held-out validation configurations, where scales and settings are chosen; the
+    # reported tables use "eval", the 50 fixed evaluation configurations.
+    eval_split: str = "eval"
     steps: int | None = None
     seed: int = 0
     overrides: tuple[str, ...] = ()
@@ -166,8 +169,9 @@ def ensure_evaluated(
 
     if spec.eval_configs is not None:
         eval_fields = {**eval_fields, "configs": tuple(spec.eval_configs)}
-    cfg = EvalConfig(trials=spec.trials, **eval_fields)
-    out = Path(run_dir) / f"eval_{spec.eval_task}"
+    cfg = EvalConfig(trials=spec.trials, split=spec.eval_split, **eval_fields)
+    suffix = "" if spec.eval_split == "eval" else f"_{spec.eval_split}"
+    out = Path(run_dir) / f"eval_{spec.eval_task}{suffix}"
     report_path = out / "report.json"
     if report_path.is_file():
         report = json.loads(report_path.read_text())
@@ -196,6 +200,7 @@ def result_row(run_dir: Path, spec: RunSpec, report: dict[str, Any]) -> dict[str
         "variant": spec.variant,
         **dict(spec.tags),
         "task": spec.eval_task,
+        "split": spec.eval_split,
         "robot_demos": data.get("robot_episodes"),
         "human_demos": data.get("human_episodes"),
         "steps": info.get("step"),

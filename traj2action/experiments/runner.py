@@ -52,6 +52,8 @@ def collection_minutes(run_dir: Path) -> float | None:
 
 def markdown_table(suite: str, rows: list[dict[str, Any]]) -> str:
     extra = [k for k in ("human_fps", "robot_fps", "collect_reset_min") if any(k in r for r in rows)]
+    if any(r.get("split", "eval") != "eval" for r in rows):
+        extra.append("split")  # scores on the validation configurations (scale selection)
     head = [
         "run",
         "variant",

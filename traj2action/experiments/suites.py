@@ -323,7 +323,36 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
     return runs
 
 
+# Robot demos per task whose robot-only baselines ``select`` compares (issue 15: each task's baseline must
+# land between about 15% and 70%, chosen on validation configurations before any other variant is trained).
+SELECT_ROBOT_DEMOS = (15, 30)
+
+
+def suite_select(scale: SuiteScale) -> list[RunSpec]:
+    """Scale selection: the robot-only baseline of every task at each of ``SELECT_ROBOT_DEMOS``, scored on
+    the validation configurations (never the evaluation ones), so the scale of ``main`` is chosen from the
+    baseline alone. Runs at the scale's own robot-demo count share ``main``'s data and training."""
+    runs = []
+    for task in TASKS:
+        for n in sorted({*SELECT_ROBOT_DEMOS, scale.robot_demos}):
+            robot = [_data(task, "robot", n, scale)]
+            runs.append(
+                _run(
+                    scale,
+                    f"{task}_baseline" if n == scale.robot_demos else f"{task}_r{n}_baseline",
+                    f"baseline_robot_{n}",
+                    "baseline",
+                    task,
+                    robot,
+                    eval_split="val",
+                    shared_with="main" if n == scale.robot_demos else "",
+                )
+            )
+    return runs
+
+
 SUITES: dict[str, Callable[[SuiteScale], list[RunSpec]]] = {
+    "select": suite_select,
     "fidelity": suite_fidelity,
     "main": suite_main,
     "scaling": suite_scaling,
