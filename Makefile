@@ -3,7 +3,7 @@ SHELL := /bin/bash
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: setup demo test test-slow lint bench
+.PHONY: setup demo test test-slow lint bench check-deps gpu-smoke
 
 setup:
 	@bash scripts/setup.sh
@@ -25,3 +25,11 @@ lint: setup
 
 bench: setup
 	.venv/bin/traj2action bench all
+
+# The dependency ranges resolve for Python 3.12 and 3.13, alone and beside LeRobot 0.6 (metadata only).
+check-deps: setup
+	.venv/bin/python scripts/check_deps.py
+
+# For whoever has a GPU: pi0-size bf16 training steps and sampled chunks, printed as JSON.
+gpu-smoke: setup
+	.venv/bin/traj2action bench gpu_smoke

@@ -82,6 +82,7 @@ def run(args: argparse.Namespace) -> dict:
     from traj2action.train.data import build_training_data, fit_environment_state_dim
     from traj2action.train.optim import build_optimizer
     from traj2action.train.sampler import StepBatchSampler
+    from traj2action.train.trainer import TrainingLoss
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -135,11 +136,8 @@ def run(args: argparse.Namespace) -> dict:
         model_times = _timed_steps(policy, optimizer, [batch] * args.steps, autocast)
         compiled_times, compile_s = [], None
         if args.compile:
-            import torch._inductor.config as inductor_config
-
-            inductor_config.fallback_random = True
             print("[bench train] compiling (forward + backward)", file=sys.stderr)
-            fn = torch.compile(policy.compute_loss, dynamic=False)
+            fn = TrainingLoss(policy, compile=True)  # the trainer's compiled loss
             t0 = time.perf_counter()
             _timed_steps(policy, optimizer, [batch] * 2, autocast, fn)
             compile_s = time.perf_counter() - t0

@@ -25,6 +25,9 @@ fi
 stamp=.venv/.installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "[setup] installing traj2action and its dependencies into .venv"
+  # The package states the torch range it supports (pyproject.toml); this machine's pin is the CPU build
+  # of torch 2.13.0, installed first so that nothing pulls a multi-GB CUDA build.
+  .venv/bin/pip install -q "torch==${TORCH_VERSION:-2.13.0}"
   .venv/bin/pip install -q -e '.[dev]'
   # The stock openpi client is a test peer for the policy server's protocol. It pins numpy<2, which
   # its websocket client does not need, so it is installed without its dependencies.

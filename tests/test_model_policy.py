@@ -305,6 +305,7 @@ def test_a_missing_camera_is_an_all_minus_one_masked_image():
         (C.STATE, torch.full((2, 8), float("nan")), "observation.state.*NaN"),
         (C.TRAJECTORY_STATE, torch.zeros(2, 2), "trajectory_state.*shape"),
         (C.TASK, ["only one"], "task"),
+        (C.LANGUAGE_TOKENS, torch.zeros(3, 5, dtype=torch.long), "language.tokens.*come together"),
     ],
 )
 def test_bad_observations_fail_naming_the_key(key, value, message):
@@ -313,6 +314,20 @@ def test_bad_observations_fail_naming_the_key(key, value, message):
     obs[key] = value
     with pytest.raises(InputError, match=message):
         policy.sample(obs)
+
+
+def test_pre_tokenized_prompts_give_the_same_prefix_as_strings():
+    """``with_tokens`` (run before a compiled loss) is the tokenization ``embed_prefix`` does itself."""
+    policy, cfg = _policy()
+    obs = synthetic_batch(cfg, 3)
+    obs[C.TASK] = ["pick", "blue tray", "push"]
+    tokens = policy.with_tokens(obs)
+    assert tokens[C.LANGUAGE_TOKENS].shape == tokens[C.LANGUAGE_MASK].shape == (3, 11)  # BOS + 9 + newline
+    assert tokens[C.LANGUAGE_MASK].sum(1).tolist() == [6, 11, 6]
+    assert policy.with_tokens(tokens) is tokens
+    with torch.no_grad():
+        for a, b in zip(policy.embed_prefix(obs), policy.embed_prefix(tokens), strict=True):
+            assert torch.equal(a, b)
 
 
 def test_bad_noise_and_stats_fail_clearly():

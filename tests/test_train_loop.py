@@ -199,3 +199,32 @@ def test_a_run_of_an_older_version_is_refused_naming_its_config(tmp_path):
     (run / "train_config.json").write_text(json.dumps(saved))
     with pytest.raises(ConfigError, match=r"train_config\.json.*robot_fps.*another traj2action version"):
         train(_cfg("steps=2"), run, _data(), progress=False)
+
+
+def test_compiled_loss_does_not_recompile_for_each_arrangement_of_prompts(monkeypatch):
+    """Prompts are tokenized before the compiled loss: a batch's strings never reach a dynamo guard, so
+    PTT's two prompts in ever new orders compile once (they recompiled up to the cache limit, then ran
+    eager)."""
+    import torch._dynamo.testing
+
+    from traj2action import constants as C
+    from traj2action.model import InputError, build_policy, synthetic_batch, unit_stats
+    from traj2action.train.trainer import TrainingLoss
+
+    torch._dynamo.reset()
+    counter = torch._dynamo.testing.CompileCounter()
+    real_compile = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: real_compile(fn, backend=counter, dynamic=False))
+    cfg = TRAIN_PRESETS["tiny"].model
+    loss = TrainingLoss(build_policy(cfg, unit_stats(cfg)), compile=True)
+    prompts = ["put the tomato in the yellow tray", "put the tomato in the blue tray!!"]  # same length
+    frames = []
+    for order in ([0, 1, 0, 1], [1, 0, 0, 1], [1, 1, 0, 0]):
+        batch = synthetic_batch(cfg, 4, human_rows=1)
+        batch[C.TASK] = [prompts[i] for i in order]
+        assert torch.isfinite(loss(batch)["loss"])
+        frames.append(counter.frame_count)
+    assert frames[0] >= 1 and frames == [frames[0]] * 3
+    batch[C.STATE] = torch.full_like(batch[C.STATE], float("nan"))  # checked before the graph, by name
+    with pytest.raises(InputError, match=r"observation\.state.*NaN"):
+        loss(batch)

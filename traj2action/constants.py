@@ -20,6 +20,9 @@ ACTION_IS_PAD = "action_is_pad"
 TRAJECTORY_IS_PAD = "trajectory_is_pad"
 HAS_ACTION = "has_action"
 TASK = "task"
+# The prompt as token ids and their mask (LeRobot's names), added by ``Traj2ActionPolicy.with_tokens``.
+LANGUAGE_TOKENS = "observation.language.tokens"
+LANGUAGE_MASK = "observation.language.attention_mask"
 IMAGE_MASK_PREFIX = "observation.image_masks."
 
 # Dimensions.

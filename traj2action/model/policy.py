@@ -97,6 +97,12 @@ class Traj2ActionPolicy(nn.Module):
             self._stat_cache[(key, dev)] = (mean, std)
         return self._stat_cache[(key, dev)]
 
+    def cache_stats(self, dev: torch.device) -> None:
+        """Every normalisation statistic on ``dev`` now, so that a compiled graph finds its cache full (a
+        cache filled inside the graph changes its guards and recompiles it once)."""
+        for key in self.stats:
+            self._stat(key, dev)
+
     def _norm(self, key: str, x: Tensor) -> Tensor:
         mean, std = self._stat(key, x.device)
         return (x.float() - mean) / std
@@ -147,20 +153,36 @@ class Traj2ActionPolicy(nn.Module):
             env = self._norm(C.ENVIRONMENT_STATE, env).to(self.env_proj.weight.dtype)
             embs.append(self.env_proj(env).view(b, cfg.environment_state_tokens, cfg.vlm.width))
             valid.append(torch.ones(b, cfg.environment_state_tokens, dtype=torch.bool, device=dev))
+        tokens = self.with_tokens(obs)
+        ids, mask = tokens[C.LANGUAGE_TOKENS].to(dev), tokens[C.LANGUAGE_MASK].to(dev)
+        if ids.ndim != 2 or ids.shape != mask.shape or ids.shape[0] != b:
+            raise InputError(
+                f"{C.LANGUAGE_TOKENS!r} {tuple(ids.shape)} and {C.LANGUAGE_MASK!r} {tuple(mask.shape)} "
+                f"must both be (B={b}, L)"
+            )
+        embs.append(self.embed_tokens(ids) * math.sqrt(cfg.vlm.width))
+        valid.append(mask.bool())
+        return torch.cat(embs, 1), torch.cat(valid, 1)
+
+    def with_tokens(self, obs: Mapping) -> Mapping:
+        """``obs`` with its prompts as ids (B, L) long and mask (B, L) bool, L the longest prompt of the
+        batch; unchanged if it has them. Training calls this before the compiled loss: prompts are strings,
+        and torch.compile would guard on (and recompile for) every arrangement of them in a batch."""
+        if C.LANGUAGE_TOKENS in obs or C.LANGUAGE_MASK in obs:
+            if C.LANGUAGE_TOKENS not in obs or C.LANGUAGE_MASK not in obs:
+                raise InputError(f"{C.LANGUAGE_TOKENS!r} and {C.LANGUAGE_MASK!r} come together")
+            return obs
         if C.TASK not in obs:
             raise InputError(f"observation has no {C.TASK!r} (a list of str)")
         task = obs[C.TASK]
         ids, mask = tokenize(
-            self.tokenizer, [task] if isinstance(task, str) else list(task), cfg.max_token_len
+            self.tokenizer, [task] if isinstance(task, str) else list(task), self.cfg.max_token_len
         )
+        b = _batch_size(obs)
         if ids.shape[0] != b:
             raise InputError(f"{C.TASK!r} has {ids.shape[0]} strings for a batch of {b}")
         keep = max(int(mask.sum(1).max()), 1)  # drop padding columns no sample uses
-        ids, mask = ids[:, :keep], mask[:, :keep]
-        lang = self.embed_tokens(ids.to(dev))
-        embs.append(lang * math.sqrt(cfg.vlm.width))
-        valid.append(mask.to(dev))
-        return torch.cat(embs, 1), torch.cat(valid, 1)
+        return {**obs, C.LANGUAGE_TOKENS: ids[:, :keep], C.LANGUAGE_MASK: mask[:, :keep]}
 
     def _states(self, obs: Mapping, has_action: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
         """Normalised, zero-padded robot state (B, max_state_dim) and trajectory state (B, max_traj_dim)."""
@@ -488,6 +510,10 @@ def _get(obs: Mapping, key: str, dev) -> Tensor:
 
 
 def _finite(x: Tensor, key: str) -> Tensor:
+    """``x``, checked finite. Skipped inside torch.compile, where the data-dependent branch would break the
+    graph at every input: the compiled training loss checks its batch before the graph (trainer)."""
+    if torch.compiler.is_compiling():
+        return x
     if x.is_floating_point() and not torch.isfinite(x).all():
         raise InputError(f"{key!r} contains NaN or inf")
     return x

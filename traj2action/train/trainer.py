@@ -26,6 +26,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from traj2action.config import ConfigError, diff, from_dict, to_dict
+from traj2action.model.policy import InputError
 
 from . import checkpoint as ck
 from .config import RESUMABLE_FIELDS, TrainConfig
@@ -38,15 +39,31 @@ RUN_INFO = "run.json"
 METRICS = "metrics.jsonl"  # one JSON line per logged step: step, losses, lr, grad_norm, samples_per_s
 
 
-class _Loss(nn.Module):
-    """Routes ``forward`` to ``policy.compute_loss`` so DDP sees a normal forward pass."""
+class TrainingLoss(nn.Module):
+    """Routes ``forward`` to ``policy.compute_loss`` so DDP sees a normal forward pass. With ``compile``
+    the loss (forward and backward) runs through torch.compile (inductor; the first steps compile), the
+    prompts tokenized before it so that no string reaches the compiled graph."""
 
-    def __init__(self, policy: nn.Module):
+    def __init__(self, policy: nn.Module, compile: bool = False):
         super().__init__()
         self.policy = policy
+        self.compiled = compile
+        self._loss = policy.compute_loss
+        if compile:
+            import torch._inductor.config as inductor_config
+
+            # The flow-matching noise and times then come from torch's generator as in eager mode, so a
+            # compiled run draws the same samples (and resumes as exactly) as an eager one.
+            inductor_config.fallback_random = True
+            self._loss = torch.compile(policy.compute_loss, dynamic=False)
 
     def forward(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        return self.policy.compute_loss(batch)
+        if self.compiled:
+            self.policy.cache_stats(self.policy.embed_tokens.weight.device)
+            for key, value in batch.items():  # the checks the compiled graph leaves out
+                if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
+                    raise InputError(f"training batch {key!r} contains NaN or inf")
+        return self._loss(self.policy.with_tokens(batch))
 
 
 def _attention_kernels(device: torch.device) -> contextlib.AbstractContextManager:
@@ -193,14 +210,7 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         set_rng_state(state["rng"][min(accelerator.process_index, len(state["rng"]) - 1)])
-    loss_module = _Loss(policy)
-    if cfg.compile:  # forward and backward through torch.compile (inductor); the first steps compile
-        import torch._inductor.config as inductor_config
-
-        # The flow-matching noise and times then come from torch's generator as in eager mode, so a
-        # compiled run draws the same samples (and resumes as exactly) as an eager one.
-        inductor_config.fallback_random = True
-        loss_module.forward = torch.compile(loss_module.forward, dynamic=False)
+    loss_module = TrainingLoss(policy, compile=cfg.compile)
     model, optimizer = accelerator.prepare(loss_module, optimizer)
 
     sampler = StepBatchSampler(

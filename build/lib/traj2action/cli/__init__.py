@@ -1,0 +1,1 @@
+"""Command-line interface. Each module here defines ``register(subparsers)`` for one command group."""

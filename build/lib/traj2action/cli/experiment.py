@@ -1,0 +1,56 @@
+"""``traj2action experiment NAME``: run one of the paper's experiment suites in simulation.
+
+Suites: select (choose the scale on validation configurations), main, scaling, substitution, fps,
+zero-shot, fidelity. Finished runs are skipped and unfinished ones resumed,
+so a suite can be completed over several sittings; ``--only`` runs a subset, ``--list`` shows the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("experiment", help="run a paper experiment suite (resumable)", description=__doc__)
+    p.add_argument("name", help="select, main, scaling, substitution, fps, zero-shot or fidelity")
+    p.add_argument("--scale", default="cpu", help="cpu (default) or tiny (smoke test)")
+    p.add_argument("--out", type=Path, default=Path("outputs/experiments"))
+    p.add_argument("--only", nargs="+", metavar="RUN", help="run only these runs of the suite")
+    p.add_argument("--results-md", type=Path, default=Path("docs/results.md"), help="section written here")
+    p.add_argument("--no-docs", action="store_true", help="do not touch docs/results.md")
+    p.add_argument("--list", action="store_true", help="list the suite's runs and exit")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from traj2action.experiments.runner import run_suite
+    from traj2action.experiments.suites import suite_runs
+
+    if args.list:
+        for spec in suite_runs(args.name, args.scale):
+            human = sum(d.episodes for d in spec.human)
+            robot = sum(d.episodes for d in spec.robot)
+            shared = f" (run of {spec.shared_with})" if spec.shared_with else ""
+            print(
+                f"{spec.name:<24} {spec.variant:<14} {spec.eval_task} robot={robot} human={human} "
+                f"{spec.overrides}{shared}"
+            )
+        return 0
+    result = run_suite(
+        args.name,
+        args.out,
+        args.scale,
+        only=args.only,
+        results_md=None if args.no_docs else args.results_md,
+        progress=not args.no_progress,
+    )
+    print((args.out / args.name / "table.md").read_text())
+    print(
+        json.dumps(
+            {"results": str(args.out / args.name / "results.json"), "wall_s": round(result["wall_s"], 1)}
+        )
+    )
+    return 0

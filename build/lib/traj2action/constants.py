@@ -1,0 +1,41 @@
+"""Names and sizes shared by every part of the package (DESIGN.md sections 2 and 3).
+
+Quaternions are stored in ``xyzw`` order everywhere (state, environment state, geometry helpers).
+"""
+
+# Feature keys of the on-disk datasets (LeRobot naming).
+IMAGE_PREFIX = "observation.images."
+CAMERAS = ("left", "ego")
+IMAGE_LEFT = "observation.images.left"
+IMAGE_EGO = "observation.images.ego"
+STATE = "observation.state"
+TRAJECTORY_STATE = "observation.trajectory_state"
+ENVIRONMENT_STATE = "observation.environment_state"
+ACTION = "action"
+HAND_KEYPOINTS_3D = "observation.hand.keypoints_3d"
+
+# Keys the loader adds to each training sample.
+TRAJECTORY = "trajectory"
+ACTION_IS_PAD = "action_is_pad"
+TRAJECTORY_IS_PAD = "trajectory_is_pad"
+HAS_ACTION = "has_action"
+TASK = "task"
+IMAGE_MASK_PREFIX = "observation.image_masks."
+
+# Dimensions.
+STATE_DIM = 8  # xyz (3) + quaternion xyzw (4) + gripper width (1)
+# The state quaternion's sign: the hemisphere of the gripper pointing down (fingers closing along world x),
+# so it is continuous over every pose less than 180 degrees from it. With the usual w >= 0 instead, a
+# down-pointing gripper (w ~ 0) flips between q and -q within an episode, a jump of ~1.4 in the state.
+STATE_QUAT_REFERENCE = (0.5**0.5, 0.5**0.5, 0.0, 0.0)
+TRAJECTORY_DIM = 3  # endpoint xyz
+ACTION_DIM = 7  # dpos (3) + axis-angle drot (3) + gripper command in [-1, 1] (+1 close)
+CHUNK = 50
+MAX_DIM = 32
+
+EMBODIMENTS = ("robot", "human")
+TASKS = ("pwb", "ptt", "srp", "spc")
+
+# Gripper hysteresis thresholds used when executing a command (DESIGN.md section 2).
+GRIPPER_CLOSE_ABOVE = 0.95
+GRIPPER_OPEN_BELOW = -0.95

@@ -1,0 +1,157 @@
+"""Small file helpers: atomic writes (temp file + os.replace) and arrow <-> numpy conversion."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .errors import DatasetError
+
+
+def _tmp(path: Path, suffix: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    os.close(fd)
+    return Path(name)
+
+
+def _fsync(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    tmp = _tmp(path, ".tmp.json")
+    try:
+        tmp.write_text(json.dumps(data, indent=4, ensure_ascii=False) + "\n")
+        _fsync(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_parquet_atomic(path: Path, table: pa.Table) -> None:
+    tmp = _tmp(path, ".tmp.parquet")
+    try:
+        pq.write_table(table, tmp, compression="snappy")
+        _fsync(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def read_json(path: Path) -> Any:
+    if not path.exists():
+        raise DatasetError(path, None, "metadata file is missing")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(path, None, f"not valid JSON ({e})") from e
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    if not path.exists():
+        raise DatasetError(path, None, "metadata file is missing")
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines()):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            raise DatasetError(path, None, f"line {i + 1} is not valid JSON ({e})") from e
+    return rows
+
+
+def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    if not path.exists():
+        raise DatasetError(path, None, "parquet file is missing")
+    try:
+        return pq.read_table(path, columns=columns)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise DatasetError(path, None, f"cannot read parquet (truncated or corrupt?): {e}") from e
+
+
+_PA = {
+    "float32": pa.float32(),
+    "float64": pa.float64(),
+    "int64": pa.int64(),
+    "int32": pa.int32(),
+    "int16": pa.int16(),
+    "int8": pa.int8(),
+    "uint8": pa.uint8(),
+    "bool": pa.bool_(),
+}
+
+
+def arrow_type(dtype: str) -> pa.DataType:
+    try:
+        return _PA[dtype]
+    except KeyError:
+        return pa.from_numpy_dtype(np.dtype(dtype))
+
+
+def numpy_to_arrow(arr: np.ndarray, dtype: str, shape: list[int]) -> pa.Array:
+    """(N, *shape) array -> the arrow column LeRobot's HF features give: scalar for shape (1,),
+    fixed-size list for 1-D, nested lists (Array2D/3D storage) for more."""
+    n = arr.shape[0]
+    t = arrow_type(dtype)
+    flat = pa.array(np.ascontiguousarray(arr).reshape(-1), type=t)
+    if list(shape) == [1]:
+        return flat
+    if len(shape) == 1:
+        return pa.FixedSizeListArray.from_arrays(flat, shape[0])
+    out = flat
+    count = n * int(np.prod(shape))
+    for d in reversed(shape):
+        count //= d
+        offsets = pa.array(np.arange(count + 1, dtype=np.int32) * d)
+        out = pa.ListArray.from_arrays(offsets, out)
+    return out
+
+
+def arrow_to_numpy(
+    col: pa.ChunkedArray | pa.Array, dtype: str, shape: list[int], path: Path, key: str
+) -> np.ndarray:
+    """Inverse of :func:`numpy_to_arrow` (accepts list, large_list or fixed-size list nesting)."""
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks() if col.num_chunks != 1 else col.chunk(0)
+    n = len(col)
+    if col.null_count:
+        raise DatasetError(path, key, f"{col.null_count} null values")
+    values = col
+    depth = 0
+    while (
+        pa.types.is_list(values.type)
+        or pa.types.is_large_list(values.type)
+        or pa.types.is_fixed_size_list(values.type)
+    ):
+        if values.null_count:
+            raise DatasetError(path, key, "null values inside lists")
+        values = values.flatten()
+        depth += 1
+    expected_depth = 0 if list(shape) == [1] else len(shape)
+    size = int(np.prod(shape))
+    if len(values) != n * size or (depth != expected_depth and not (depth == 1 and list(shape) == [1])):
+        got = len(values) / n if n else 0
+        raise DatasetError(
+            path, key, f"expected shape {tuple(shape)} per frame, got {got:g} values at nesting depth {depth}"
+        )
+    try:
+        arr = values.to_numpy(zero_copy_only=False)
+    except (pa.ArrowInvalid, pa.ArrowTypeError) as e:
+        raise DatasetError(path, key, f"cannot convert to numpy: {e}") from e
+    return (
+        np.asarray(arr)
+        .astype(np.dtype(dtype) if dtype != "bool" else np.bool_, copy=False)
+        .reshape((n, *shape))
+    )

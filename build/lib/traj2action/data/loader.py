@@ -1,0 +1,237 @@
+"""Training samples from one or several datasets (human and robot), as a torch Dataset and DataLoader.
+
+One sample (``docs/architecture.md``, "training samples"): images of the configured cameras at
+``image_size`` with their masks, ``observation.state`` (zeros for human rows),
+``observation.trajectory_state``, optionally ``observation.environment_state`` (human rows too, when their
+dataset records it), the trajectory chunk (positions at ``t+s, t+2s, .., t+Hs`` with stride
+``s = dataset fps / trajectory fps``), the action chunk (robot rows: ``H`` actions at the robot
+*trajectory's* rate, action ``k`` moving the robot from frame ``t+ks`` to ``t+(k+1)s``, so it ends exactly
+at trajectory point ``k``; at stride 1 the recorded actions, otherwise recomputed between the kept frames
+as ``traj2action dataset resample`` does; zeros and all-padded for human rows), ``action_is_pad`` /
+``trajectory_is_pad``, ``has_action``, ``task`` and ``embodiment``. A chunk running past the episode end
+holds still: trajectory points repeat the last position, actions are a zero motion with the last gripper
+command (DESIGN.md, padding in time). Values are raw (not normalised).
+
+Mixing: with ``human_ratio = r`` every draw picks a human sample with probability ``r`` (a
+``WeightedRandomSampler`` over all frames, seeded), so ``r`` is the *expected* fraction of human samples
+in a batch; within an embodiment, frames are drawn uniformly. ``human_ratio=None`` draws every frame
+uniformly (the natural ratio of the datasets' sizes).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, RandomSampler, WeightedRandomSampler
+
+from traj2action import constants as C
+from traj2action.config import frozen
+
+from .errors import DatasetError
+from .reader import Dataset
+from .resample import interval_actions
+from .transforms import image_to_model
+
+
+@frozen
+class LoaderConfig:
+    image_size: int = 96
+    cameras: tuple[str, ...] = C.CAMERAS
+    chunk_size: int = C.CHUNK
+    human_trajectory_fps: float = 30.0
+    robot_trajectory_fps: float = 10.0
+    human_ratio: float | None = None  # expected fraction of human samples; None: uniform over all frames
+    images: bool = True  # False: state-only samples (no image keys)
+    use_environment_state: bool = True  # include observation.environment_state when a dataset has it
+    batch_size: int = 32
+    num_workers: int = 0
+    num_samples: int | None = None  # draws per epoch; None: total number of frames
+    seed: int = 0
+    drop_last: bool = True
+    cache_mb: float = 512  # decoded-frame cache per dataset per worker
+    pin_memory: bool = False
+    # worker start method ("fork", "spawn", "forkserver"); None: the platform default. Forked workers are
+    # safe after the parent decoded or encoded video (see traj2action.data.video).
+    mp_context: str | None = None
+
+
+def _as_dataset(src: str | Path | Dataset, cache_mb: float) -> Dataset:
+    return src if isinstance(src, Dataset) else Dataset(src, cache_mb=cache_mb)
+
+
+class TrajectoryDataset(torch.utils.data.Dataset):
+    """Map-style dataset over every frame of several LeRobot datasets; item i -> one sample dict."""
+
+    def __init__(
+        self,
+        sources: Iterable[str | Path | Dataset],
+        cfg: LoaderConfig | None = None,
+        trajectory_fps: Sequence[float | None] | None = None,
+    ):
+        self.cfg = cfg = cfg or LoaderConfig()
+        self.datasets = [_as_dataset(s, cfg.cache_mb) for s in sources]
+        if not self.datasets:
+            raise ValueError("no datasets given")
+        tf = list(trajectory_fps) if trajectory_fps is not None else [None] * len(self.datasets)
+        if len(tf) != len(self.datasets):
+            raise ValueError(f"{len(tf)} trajectory fps for {len(self.datasets)} datasets")
+        self.strides: list[int] = []
+        env_dim = None
+        for ds, fps in zip(self.datasets, tf, strict=True):
+            info = ds.root / "meta/info.json"
+            if C.TRAJECTORY_STATE not in ds.features:
+                raise DatasetError(
+                    info, C.TRAJECTORY_STATE, "every training dataset needs the trajectory state"
+                )
+            if ds.embodiment == "robot":
+                for k in (C.STATE, C.ACTION):
+                    if k not in ds.features:
+                        raise DatasetError(info, k, "a robot dataset needs state and action")
+            if cfg.use_environment_state and C.ENVIRONMENT_STATE in ds.features:
+                d = int(np.prod(ds.features[C.ENVIRONMENT_STATE]["shape"]))
+                if env_dim is not None and d != env_dim:
+                    raise DatasetError(
+                        info,
+                        C.ENVIRONMENT_STATE,
+                        f"dimension {d} differs from another dataset's {env_dim}",
+                    )
+                env_dim = d
+            fps = fps or (cfg.robot_trajectory_fps if ds.embodiment == "robot" else cfg.human_trajectory_fps)
+            stride = ds.fps / fps
+            if fps > ds.fps + 1e-6 or abs(stride - round(stride)) > 1e-6:
+                raise DatasetError(
+                    info,
+                    "fps",
+                    f"trajectory fps {fps:g} must divide the dataset fps {ds.fps:g} (stride {stride:g})",
+                )
+            self.strides.append(round(stride))
+        self.env_dim = env_dim
+        self._offsets = np.cumsum([0] + [ds.num_frames for ds in self.datasets])
+        self._ends = [
+            ds.episode_bounds()[:, 1] if ds.num_episodes else np.zeros(0, np.int64) for ds in self.datasets
+        ]
+        self._tasks = [[ds.episode_task(k) for k in range(ds.num_episodes)] for ds in self.datasets]
+        self._cam_keys = [f"{C.IMAGE_PREFIX}{c}" for c in cfg.cameras]
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    @property
+    def is_human(self) -> np.ndarray:
+        """(len,) bool: which items come from human datasets."""
+        return np.concatenate([np.full(ds.num_frames, ds.embodiment == "human") for ds in self.datasets])
+
+    def sample_weights(self, human_ratio: float | None) -> np.ndarray:
+        human = self.is_human
+        if human_ratio is None:
+            return np.ones(len(self), np.float64)
+        if not 0.0 <= human_ratio <= 1.0:
+            raise ValueError(f"human_ratio must be in [0, 1], got {human_ratio}")
+        nh, nr = int(human.sum()), int((~human).sum())
+        if (human_ratio > 0 and nh == 0) or (human_ratio < 1 and nr == 0):
+            raise ValueError(
+                f"human_ratio={human_ratio} needs both embodiments; have {nh} human and {nr} robot frames"
+            )
+        w = np.where(human, human_ratio / max(nh, 1), (1 - human_ratio) / max(nr, 1))
+        return w
+
+    def locate(self, i: int) -> tuple[int, int, int]:
+        """item -> (dataset, episode, frame in episode)."""
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        d = int(np.searchsorted(self._offsets, i, side="right") - 1)
+        r = i - int(self._offsets[d])
+        e = int(np.searchsorted(self._ends[d], r, side="right"))
+        start = int(self.datasets[d].episode_bounds()[e, 0])
+        return d, e, r - start
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        cfg = self.cfg
+        d, e, t = self.locate(int(i))
+        ds = self.datasets[d]
+        a, b = ds.episode_bounds()[e]
+        n = int(b - a)
+        h = cfg.chunk_size
+        out: dict[str, Any] = {}
+        if cfg.images:
+            for cam, key in zip(cfg.cameras, self._cam_keys, strict=True):
+                if key in ds.camera_keys:
+                    img = ds.frames(key, e, [t])[0]
+                    out[key], _ = image_to_model(img, cfg.image_size)
+                    out[f"{C.IMAGE_MASK_PREFIX}{cam}"] = True
+                else:
+                    out[key], _ = image_to_model(None, cfg.image_size)
+                    out[f"{C.IMAGE_MASK_PREFIX}{cam}"] = False
+        traj_col = ds.column(C.TRAJECTORY_STATE)
+        out[C.TRAJECTORY_STATE] = traj_col[a + t].astype(np.float32)
+        s = self.strides[d]
+        ti = t + s * np.arange(1, h + 1)
+        out[C.TRAJECTORY_IS_PAD] = ti > n - 1
+        out[C.TRAJECTORY] = traj_col[a + np.minimum(ti, n - 1)].astype(np.float32)
+        if ds.embodiment == "robot":
+            state = ds.column(C.STATE)
+            out[C.STATE] = state[a + t].astype(np.float32)
+            frames = t + s * np.arange(h)  # action k starts at frame t + ks and ends at trajectory point k
+            out[C.ACTION_IS_PAD] = frames > n - 1
+            kept = np.minimum(frames, n - 1)
+            actions = ds.column(C.ACTION)[a:b]
+            if s == 1:
+                out[C.ACTION] = actions[kept].astype(np.float32)
+                out[C.ACTION][out[C.ACTION_IS_PAD], :6] = 0.0  # hold still, last gripper command
+                out[C.ACTION][out[C.ACTION_IS_PAD], 6] = actions[n - 1, 6]
+            else:
+                out[C.ACTION] = interval_actions(state[a:b], actions, kept, s)
+            out[C.HAS_ACTION] = True
+        else:
+            out[C.STATE] = np.zeros(C.STATE_DIM, np.float32)
+            out[C.ACTION_IS_PAD] = np.ones(h, bool)
+            out[C.ACTION] = np.zeros((h, C.ACTION_DIM), np.float32)
+            out[C.HAS_ACTION] = False
+        if self.env_dim is not None:
+            if C.ENVIRONMENT_STATE in ds.features:
+                out[C.ENVIRONMENT_STATE] = (
+                    ds.column(C.ENVIRONMENT_STATE)[a + t].reshape(-1).astype(np.float32)
+                )
+            else:  # a human session without a scene state (real recordings): image models only, see train.data
+                out[C.ENVIRONMENT_STATE] = np.zeros(self.env_dim, np.float32)
+        out[C.TASK] = self._tasks[d][e]
+        out["embodiment"] = ds.embodiment
+        return out
+
+
+def make_sampler(dataset: TrajectoryDataset, cfg: LoaderConfig):
+    g = torch.Generator().manual_seed(cfg.seed)
+    n = cfg.num_samples or len(dataset)
+    if cfg.human_ratio is None:
+        return RandomSampler(
+            dataset, replacement=False, num_samples=n if cfg.num_samples else None, generator=g
+        )
+    w = torch.as_tensor(dataset.sample_weights(cfg.human_ratio), dtype=torch.double)
+    return WeightedRandomSampler(w, num_samples=n, replacement=True, generator=g)
+
+
+def make_loader(
+    sources: Iterable[str | Path | Dataset] | TrajectoryDataset,
+    cfg: LoaderConfig | None = None,
+    trajectory_fps: Sequence[float | None] | None = None,
+) -> DataLoader:
+    """A DataLoader of default-collated batches (``task`` and ``embodiment`` become lists of str)."""
+    cfg = cfg or LoaderConfig()
+    ds = (
+        sources if isinstance(sources, TrajectoryDataset) else TrajectoryDataset(sources, cfg, trajectory_fps)
+    )
+    return DataLoader(
+        ds,
+        batch_size=cfg.batch_size,
+        sampler=make_sampler(ds, cfg),
+        num_workers=cfg.num_workers,
+        drop_last=cfg.drop_last,
+        pin_memory=cfg.pin_memory,
+        persistent_workers=cfg.num_workers > 0,
+        # with spawn, datasets pickle to the workers without their caches (see Dataset.__getstate__)
+        multiprocessing_context=(cfg.mp_context or None) if cfg.num_workers > 0 else None,
+    )

@@ -1,0 +1,263 @@
+"""Evaluation over a task's fixed trial set, through THE control loop (``traj2action.robot.control_loop``).
+
+A trial = reset the robot to fixed configuration ``k`` (0..49), run one episode of the policy, record
+success / waypoints. Trials are seeded by their index, so re-running an evaluation reproduces it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from traj2action import constants as C
+from traj2action.config import frozen
+from traj2action.robot.control_loop import EpisodeRecord, LoopConfig, PolicyFn, run_episode
+from traj2action.robot.interfaces import Robot
+
+from .metrics import summarise
+
+NUM_CONFIGS = 50
+START_SEED = 10_000
+
+
+@frozen
+class EvalConfig:
+    trials: int = NUM_CONFIGS  # the first ``trials`` of the task's fixed configurations
+    first_config: int = 0
+    configs: tuple[int, ...] | None = None  # explicit configuration indices (overrides trials/first_config)
+    # Which fixed set: "eval" (reported numbers) or "val" (held out for choosing scales and settings).
+    split: str = "eval"
+    # Where trial k starts the arm: "random" draws a start pose from the demonstrations' start box with
+    # seed START_SEED + k (fixed per trial, inside the training distribution); "home" uses the env's home
+    # pose, which the scripted demonstrations never start from.
+    start: Literal["random", "home"] = "random"
+    execute_steps: int = 10  # actions executed from each predicted chunk
+    max_steps: int | None = None  # actions per trial; None: the task's time limit at control_hz
+    control_hz: float | None = None  # None: the rate the checkpoint was trained at (its model.control_hz)
+    seed: int = 0  # trial k samples its flow-matching noise from seed + k
+    videos: int = 3  # record the first ``videos`` trials
+    video_camera: str = "left"
+    # CPU threads for the policy while evaluating (0: leave torch's setting). One observation at a time
+    # means small matrices, where a second thread mostly waits; on a shared machine it is ~10x slower.
+    torch_threads: int = 1
+
+
+def trial_indices(cfg: EvalConfig) -> list[int]:
+    from traj2action.sim.tasks import SPLITS
+
+    if cfg.split not in SPLITS:
+        raise ValueError(f"unknown configuration split {cfg.split!r}; splits: {', '.join(SPLITS)}")
+    if cfg.configs is not None:
+        bad = [k for k in cfg.configs if not 0 <= k < NUM_CONFIGS]
+        if bad or not cfg.configs:
+            raise ValueError(f"configs {list(cfg.configs)} must be a non-empty list of indices in 0..49")
+        return list(cfg.configs)
+    if cfg.trials < 1 or cfg.first_config < 0 or cfg.first_config + cfg.trials > NUM_CONFIGS:
+        raise ValueError(
+            f"trials {cfg.first_config}..{cfg.first_config + cfg.trials - 1} are outside the {NUM_CONFIGS} "
+            "fixed configurations (0..49)"
+        )
+    return list(range(cfg.first_config, cfg.first_config + cfg.trials))
+
+
+class TrialRobot:
+    """Wraps the robot for one trial: renders only what is needed, and records a video if asked.
+
+    The control loop asks for images only when it predicts a new chunk. A policy without images needs
+    none (``policy_images=False`` skips that rendering); a video wants every control step, so only
+    recorded trials (``video_camera`` set) pay for rendering after each action.
+    """
+
+    def __init__(self, robot: Robot, policy_images: bool = True, video_camera: str | None = None):
+        self.robot, self.policy_images = robot, policy_images
+        self.key = None if video_camera is None else f"{C.IMAGE_PREFIX}{video_camera}"
+        self.frames: list[np.ndarray] = []
+
+    def observe(self, render: bool = True) -> dict[str, Any]:
+        obs = self.robot.observe(render=(render and self.policy_images) or self.key is not None)
+        if self.key is not None:
+            if self.key not in obs:
+                raise ValueError(f"cannot record a video of camera {self.key!r}: the robot has {sorted(obs)}")
+            if not render or not self.frames:  # a render=True call repeats the state of the step before it
+                self.frames.append(np.asarray(obs[self.key]))
+        return obs
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.robot, name)
+
+
+def run_trials(
+    robot: Robot,
+    policy_fn: PolicyFn,
+    task: str,
+    metric: str,
+    cfg: EvalConfig,
+    reset_options: Callable[[int], Mapping[str, Any]] | None = None,
+    progress: bool = True,
+    policy_images: bool = True,
+) -> tuple[list[dict[str, Any]], list[EpisodeRecord], dict[int, list[np.ndarray]]]:
+    """Run the trials; returns per-trial JSON rows, the episode records, and video frames by trial."""
+    if cfg.max_steps is None:
+        raise ValueError(
+            "run_trials needs EvalConfig.max_steps (evaluate_checkpoint fills in the task's limit)"
+        )
+    # Not paced (realtime=False): the simulated robot steps at the rate it was built with.
+    rate = {"control_hz": cfg.control_hz} if cfg.control_hz else {}
+    loop = LoopConfig(execute_steps=cfg.execute_steps, max_steps=cfg.max_steps, realtime=False, **rate)
+    indices = trial_indices(cfg)
+    reset_options = reset_options or (lambda k: sim_reset_options(k, cfg.start, cfg.split))
+    rows, records, videos = [], [], {}
+    bar = tqdm(indices, desc=f"eval {task}", unit="trial", disable=not progress, dynamic_ncols=True)
+    successes = 0
+    for n, k in enumerate(bar):
+        torch.manual_seed(cfg.seed + k)
+        robot.reset(**reset_options(k))
+        target = TrialRobot(robot, policy_images, cfg.video_camera if n < cfg.videos else None)
+        t0 = time.monotonic()
+        # No task override: the robot's observation carries the trial's own prompt (PTT's depends on the
+        # tray), which is what the policy was trained on; ``task`` is only the env's name.
+        record = run_episode(target, policy_fn, loop)
+        if target.frames:
+            videos[k] = target.frames
+        row = {"config_index": k, **record.summary(), "wall_s": time.monotonic() - t0}
+        rows.append(row)
+        records.append(record)
+        successes += bool(row["success"])
+        bar.set_postfix(success=f"{successes}/{n + 1}")
+    return rows, records, videos
+
+
+def sim_reset_options(k: int, start: str, split: str = "eval") -> dict[str, Any]:
+    """Reset options of fixed configuration ``k`` of ``split`` for the simulated robot (the validation
+    split also draws its start poses from other seeds)."""
+    if start == "home":
+        return {"config_index": k, "start": "home", "split": split}
+    seed = START_SEED + k + (NUM_CONFIGS if split == "val" else 0)
+    return {"config_index": k, "start": "random", "seed": seed, "split": split}
+
+
+def summary_of(rows: Sequence[Mapping[str, Any]], metric: str) -> dict[str, Any]:
+    waypoints = [r.get("waypoints") or 0 for r in rows] if metric == "task_progress" else None
+    return summarise(metric, [bool(r["success"]) for r in rows], waypoints)
+
+
+def task_metric(task: str) -> str:
+    """'task_progress' for the long-horizon tasks scored over waypoints (SRP, SPC), else 'success_rate'."""
+    from traj2action.sim import get_task
+
+    return "task_progress" if get_task(task).num_waypoints > 0 else "success_rate"
+
+
+def check_trained_for(task: str, trained_tasks: Sequence[str] | None, source: str) -> None:
+    """Refuse to evaluate a checkpoint on a task none of whose prompts it was trained on.
+
+    The check is per task, not per prompt: a PTT policy trained on yellow-tray prompts may be scored on
+    blue-tray ones (the zero-shot experiment).
+    """
+    from traj2action.sim import eval_configs, get_task
+
+    if not trained_tasks:
+        return
+    t = get_task(task)
+    prompts = sorted({t.text(c) for c in eval_configs(task)})  # both splits share the prompts
+    if not set(prompts) & set(trained_tasks):
+        raise ValueError(
+            f"{source} was trained on tasks {sorted(trained_tasks)}, not on task {task!r} "
+            f"(its prompts: {prompts})"
+        )
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    task: str,
+    out_dir: str | Path,
+    cfg: EvalConfig | None = None,
+    progress: bool = True,
+    make_robot: Callable[..., Robot] | None = None,
+) -> dict[str, Any]:
+    """Evaluate a checkpoint (or a run's latest) on ``task``; write the report, videos and plot to ``out_dir``.
+
+    Everything that can be checked is checked before the first trial: the checkpoint is complete, the task
+    exists, and the checkpoint was trained on it.
+    """
+    import dataclasses
+
+    from traj2action.serve.policy import InferenceConfig, ModelPolicy
+    from traj2action.sim import get_task
+    from traj2action.train import checkpoint as ck
+
+    from .report import REPORT, plot_trajectories, write_json, write_videos
+
+    cfg = cfg or EvalConfig()
+    path = ck.resolve_checkpoint(Path(checkpoint))
+    sim_task = get_task(task)  # unknown names fail here, listing the tasks
+    trial_indices(cfg)  # a bad trial range or split fails before anything is loaded
+    summary_in = ck.load_data_summary(path)
+    check_trained_for(task, summary_in.get("tasks"), str(path))
+    policy = load_policy(path)
+    mcfg = policy.cfg
+    if cfg.control_hz is None:  # chunks execute at the rate they were trained at (DESIGN.md, clocks)
+        cfg = dataclasses.replace(cfg, control_hz=mcfg.control_hz)
+    if cfg.max_steps is None:
+        cfg = dataclasses.replace(cfg, max_steps=round(sim_task.max_seconds * cfg.control_hz))
+    robot = (make_robot or make_sim_robot)(task, mcfg.vision.image_size, cfg.control_hz)
+    fn = ModelPolicy(policy, InferenceConfig())
+    metric = task_metric(task)
+    t0 = time.monotonic()
+    threads = torch.get_num_threads()
+    if cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
+    robot.connect()
+    try:
+        rows, records, videos = run_trials(
+            robot, fn, task, metric, cfg, progress=progress, policy_images=mcfg.use_images
+        )
+    finally:
+        robot.disconnect()
+        torch.set_num_threads(threads)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    video_paths = write_videos(out, videos, fps=cfg.control_hz)
+    shown = list(range(min(3, len(records))))
+    plot_trajectories(
+        out / "trajectories.png",
+        [records[i] for i in shown],
+        [rows[i]["config_index"] for i in shown],
+        f"{task.upper()} - {mcfg.variant} - {path.name}",
+    )
+    report = {
+        "checkpoint": str(path),
+        "task": task,
+        "variant": mcfg.variant,
+        "config": dataclasses.asdict(cfg),
+        "summary": summary_of(rows, metric),
+        "trials": rows,
+        "videos": video_paths,
+        "plot": "trajectories.png",
+        "wall_s": time.monotonic() - t0,
+    }
+    write_json(out / REPORT, report)
+    return report
+
+
+def load_policy(checkpoint: Path):
+    """The policy of a training checkpoint (its ``pretrained/`` folder) or of a bare save_pretrained folder."""
+    from traj2action.model.checkpoint import load_pretrained
+    from traj2action.train import checkpoint as ck
+
+    folder = checkpoint / ck.PRETRAINED
+    return load_pretrained(folder if folder.is_dir() else checkpoint)
+
+
+def make_sim_robot(task: str, image_size: int, control_hz: float) -> Robot:
+    """The simulated Franka of ``traj2action.robot.sim`` on ``task``."""
+    from traj2action.robot.config import SimRobotConfig
+    from traj2action.robot.sim import SimRobot
+
+    return SimRobot(SimRobotConfig(task=task, image_size=image_size, control_hz=control_hz))

@@ -1,0 +1,1 @@
+"""The demo and the paper's experiment suites: resumable collect → train → evaluate pipelines."""

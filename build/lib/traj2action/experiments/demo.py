@@ -1,0 +1,173 @@
+"""The end-to-end demo (``make demo``): collect PWB demonstrations of the simulated robot and human hand,
+train a ``baseline`` (pi0, robot data only) and a ``traj2action`` policy (+ trajectory expert + human
+data), evaluate both on the fixed PWB configurations, print a table and write plots.
+
+Scales: ``default`` fits about 15 minutes on a 2-core CPU (state-based policies; see docs/training.md);
+``tiny`` is a smoke test of every step in about a minute.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import textwrap
+import time
+from pathlib import Path
+from typing import Any
+
+from traj2action.config import frozen
+
+from .pipeline import DataSpec, RunSpec, Scale, ensure_evaluated, ensure_trained, result_row
+
+
+@frozen
+class DemoScale(Scale):
+    max_steps: int | None = None  # per trial; None: the task's time limit
+
+
+SCALES = {
+    "default": DemoScale(
+        robot_demos=30,
+        human_demos=60,
+        preset="sim-state",
+        steps=600,
+        trials=20,
+        image_size=96,
+        # One torch thread: on this shared 2-core machine it trains >10x faster than two (docs/training.md).
+        # Human rows beside the full robot batch, half as many (the fidelity suite's rule, docs/results.md).
+        overrides=(
+            "save_every=300",
+            "schedule.warmup_steps=50",
+            "schedule.decay_steps=600",
+            "torch_threads=1",
+            "compile=true",
+            "data.human_batch_size=16",
+        ),
+    ),
+    "tiny": DemoScale(
+        robot_demos=2,
+        human_demos=2,
+        preset="tiny",
+        steps=2,
+        trials=2,
+        image_size=32,
+        overrides=("save_every=2",),
+        max_steps=20,
+    ),
+}
+TASK = "pwb"
+
+
+def demo_runs(scale: DemoScale, seed: int = 0) -> list[RunSpec]:
+    robot = (
+        DataSpec(
+            task=TASK, embodiment="robot", episodes=scale.robot_demos, seed=seed, image_size=scale.image_size
+        ),
+    )
+    human = (
+        DataSpec(
+            task=TASK,
+            embodiment="human",
+            episodes=scale.human_demos,
+            seed=seed + 1,
+            image_size=scale.image_size,
+        ),
+    )
+    common = dict(
+        preset=scale.preset,
+        robot=robot,
+        eval_task=TASK,
+        steps=scale.steps,
+        seed=seed,
+        overrides=scale.overrides,
+        trials=scale.trials,
+    )
+    return [
+        RunSpec(name="baseline", variant="baseline", **common),
+        RunSpec(name="traj2action", variant="traj2action", human=human, **common),
+    ]
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    head = f"{'variant':<12} {'robot':>5} {'human':>5} {'steps':>5} {'train min':>9} {'score':>7}  95% CI"
+    lines = [head, "-" * len(head)]
+    footer = (
+        f"One training seed and {rows[0]['trials']} trials per row: PWB success moves 10-30 points between "
+        "seeds, so this table shows the pipeline working, not which variant is better. The comparison over "
+        "3 seeds and 50 trials is docs/results.md, 'Fidelity' (traj2action experiment fidelity)."
+    )
+    for r in rows:
+        lo, hi = r["ci95"]
+        lines.append(
+            f"{r['variant']:<12} {r['robot_demos']:>5} {r['human_demos']:>5} {r['steps']:>5} "
+            f"{r['train_min']:>9.1f} {100 * r['score']:>6.1f}%  [{100 * lo:.0f}, {100 * hi:.0f}]"
+        )
+    return "\n".join([*lines, "", textwrap.fill(footer, 110)])
+
+
+def plot_demo(path: Path, rows: list[dict[str, Any]], run_dirs: list[Path]) -> None:
+    """Training losses of both runs, and the success rates with their 95% intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from traj2action.train.trainer import read_metrics
+
+    fig, (ax_loss, ax_score) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for row, run in zip(rows, run_dirs, strict=True):
+        m = read_metrics(run)
+        if m:
+            ax_loss.plot(
+                [x["step"] for x in m], [x["action_loss"] for x in m], label=f"{row['variant']} action"
+            )
+            if any(x["trajectory_loss"] for x in m):
+                ax_loss.plot(
+                    [x["step"] for x in m],
+                    [x["trajectory_loss"] for x in m],
+                    "--",
+                    label=f"{row['variant']} traj",
+                )
+    ax_loss.set_xlabel("step")
+    ax_loss.set_ylabel("flow-matching loss")
+    ax_loss.set_yscale("log")
+    ax_loss.legend(fontsize=8)
+    ax_loss.set_title("training")
+    names = [r["variant"] for r in rows]
+    scores = [100 * r["score"] for r in rows]
+    err = [
+        [100 * (r["score"] - r["ci95"][0]) for r in rows],
+        [100 * (r["ci95"][1] - r["score"]) for r in rows],
+    ]
+    ax_score.bar(names, scores, yerr=err, capsize=6, color=["#999999", "#2a7ab9"][: len(rows)])
+    ax_score.set_ylim(0, 100)
+    ax_score.set_ylabel(f"{TASK.upper()} success (%)")
+    ax_score.set_title(f"evaluation ({rows[0]['trials']} trials, 95% Wilson CI)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_demo(out: Path, scale_name: str = "default", seed: int = 0, progress: bool = True) -> dict[str, Any]:
+    if scale_name not in SCALES:
+        raise ValueError(f"unknown demo scale {scale_name!r}; scales: {', '.join(SCALES)}")
+    scale = SCALES[scale_name]
+    out = Path(out)
+    t0 = time.monotonic()
+    rows, run_dirs = [], []
+    specs = demo_runs(scale, seed)
+    for i, spec in enumerate(specs, 1):
+        print(f"[demo] {i}/{len(specs)} {spec.name}: collect (if needed) and train", file=sys.stderr)
+        run = ensure_trained(out / "runs", out / "data", spec, progress=progress)
+        print(
+            f"[demo] {i}/{len(specs)} {spec.name}: evaluate on {spec.trials} {TASK.upper()} trials",
+            file=sys.stderr,
+        )
+        eval_fields = {"max_steps": scale.max_steps} if scale.max_steps else {}
+        report = ensure_evaluated(run, spec, progress=progress, **eval_fields)
+        rows.append(result_row(run, spec, report))
+        run_dirs.append(run)
+    plot_demo(out / "demo.png", rows, run_dirs)
+    result = {"scale": scale_name, "task": TASK, "rows": rows, "wall_s": time.monotonic() - t0}
+    (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result

@@ -1,0 +1,221 @@
+"""Collect → train → evaluate, each step skipped when its result already exists.
+
+The demo and the experiment suites are lists of these steps; rerunning one after an interruption picks up
+where it stopped: finished datasets, trainings (a killed training resumes from its checkpoint) and
+evaluations are reused, and every run records its command, seed, data sizes and wall time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from traj2action.config import frozen, to_dict
+from traj2action.errors import RunError
+
+DONE = "collected.json"
+
+
+@frozen
+class Scale:
+    """How big a collect -> train -> evaluate run is: demos per embodiment, training preset and steps, trials."""
+
+    robot_demos: int
+    human_demos: int
+    preset: str
+    steps: int
+    trials: int
+    image_size: int
+    overrides: tuple[str, ...] = ()
+
+
+@frozen
+class DataSpec:
+    """A simulated demonstration set: who, which task, how many episodes, from which seed."""
+
+    task: str
+    embodiment: str  # "robot" or "human"
+    episodes: int
+    seed: int = 0
+    image_size: int = 96
+    tray: str | None = None  # PTT only: restrict the target tray (the zero-shot experiment)
+
+    @property
+    def name(self) -> str:
+        tray = f"_{self.tray}" if self.tray else ""
+        return f"{self.task}_{self.embodiment}{tray}_{self.episodes}ep_s{self.seed}_{self.image_size}px"
+
+
+@frozen
+class RunSpec:
+    """One training run and its evaluation."""
+
+    name: str
+    preset: str
+    variant: str
+    robot: tuple[DataSpec, ...]
+    human: tuple[DataSpec, ...] = ()
+    label: str = ""  # the paper's row this run reproduces (experiments)
+    tags: tuple[tuple[str, object], ...] = ()  # extra table columns, e.g. (("human_fps", 30),)
+    eval_task: str = "pwb"
+    eval_configs: tuple[int, ...] | None = None  # explicit fixed configurations (default: the first trials)
+    # "val" scores on the held-out validation configurations, where scales and settings are chosen; the
+    # reported tables use "eval", the 50 fixed evaluation configurations.
+    eval_split: str = "eval"
+    steps: int | None = None
+    seed: int = 0
+    overrides: tuple[str, ...] = ()
+    trials: int = 50
+    # The experiment that owns this run when several share it (e.g. scaling's 0-human point is main's
+    # robot-only run): it is trained and evaluated once, in that experiment's runs folder.
+    shared_with: str = ""
+
+
+def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Path:
+    """The dataset of ``spec`` under ``data_root``, collected unless a finished copy is there."""
+    from traj2action.sim.collection import SIM_VERSION, collect
+
+    out = Path(data_root) / spec.name
+    if (out / DONE).is_file() and json.loads((out / DONE).read_text()).get("sim_version") == SIM_VERSION:
+        return out
+    if out.exists():  # an interrupted collection, or one by an older simulation: start it again
+        shutil.rmtree(out)
+    t0 = time.monotonic()
+    kwargs: dict[str, Any] = {"tray": spec.tray} if spec.tray else {}
+    collect(
+        spec.task,
+        spec.embodiment,
+        spec.episodes,
+        out,
+        seed=spec.seed,
+        image_size=spec.image_size,
+        progress=progress,
+        **kwargs,
+    )
+    done = {**to_dict(spec), "sim_version": SIM_VERSION, "wall_s": time.monotonic() - t0}
+    (out / DONE).write_text(json.dumps(done, indent=2) + "\n")
+    return out
+
+
+def train_command(spec: RunSpec, robot: Sequence[Path], human: Sequence[Path], out: Path) -> list[str]:
+    """The ``traj2action train`` command line equivalent to the run (recorded, and shown to the user)."""
+    cmd = ["traj2action", "train", "--preset", spec.preset, "--variant", spec.variant, "--out", str(out)]
+    for p in robot:
+        cmd += ["--robot", str(p)]
+    for p in human:
+        cmd += ["--human", str(p)]
+    if spec.steps is not None:
+        cmd += ["--steps", str(spec.steps)]
+    cmd += ["--seed", str(spec.seed), *spec.overrides]
+    return cmd
+
+
+def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bool = True) -> Path:
+    """Train the run (or resume it, or skip it if finished); returns its run directory."""
+    import argparse
+    import shlex
+
+    from traj2action.cli.train import build_config
+    from traj2action.sim.collection import SIM_VERSION
+    from traj2action.train.data import build_training_data, fit_environment_state_dim
+    from traj2action.train.trainer import train
+
+    robot = [ensure_dataset(data_root, d, progress) for d in spec.robot]
+    human = [ensure_dataset(data_root, d, progress) for d in spec.human]
+    out = Path(runs_root) / spec.name
+    info = out / "run.json"
+    cmd = train_command(spec, robot, human, out)
+    marker = out / "sim_version.json"  # the simulation that made the run's data (datasets are recollected
+    # in place when it changes, so the command alone cannot tell)
+    if info.is_file():
+        saved = json.loads(info.read_text())
+        if saved.get("command") != shlex.join(cmd):
+            raise RunError(
+                f"{out} holds a run of another command ({saved.get('command')!r}, now {shlex.join(cmd)!r}); "
+                "move it away or pass another --out"
+            )
+        if saved.get("status") == "finished":
+            made_by = json.loads(marker.read_text())["sim_version"] if marker.is_file() else None
+            if made_by != SIM_VERSION:
+                raise RunError(
+                    f"{out} was trained on data of simulation version {made_by} (now {SIM_VERSION}); "
+                    "move it away or pass another --out"
+                )
+            return out
+    args = argparse.Namespace(
+        preset=spec.preset,
+        variant=spec.variant,
+        steps=spec.steps,
+        seed=spec.seed,
+        overrides=list(spec.overrides),
+    )
+    cfg = fit_environment_state_dim(build_config(args), robot)
+    data = build_training_data(cfg, robot, human)
+    train(cfg, out, data, command=shlex.join(cmd), progress=progress)
+    marker.write_text(json.dumps({"sim_version": SIM_VERSION}) + "\n")
+    return out
+
+
+def ensure_evaluated(
+    run_dir: Path, spec: RunSpec, progress: bool = True, **eval_fields: Any
+) -> dict[str, Any]:
+    """Evaluate the run's final checkpoint on ``spec.eval_task`` (skipped if the same evaluation exists)."""
+    from traj2action.eval.evaluate import EvalConfig, evaluate_checkpoint
+
+    if spec.eval_configs is not None:
+        eval_fields = {**eval_fields, "configs": tuple(spec.eval_configs)}
+    cfg = EvalConfig(trials=spec.trials, split=spec.eval_split, **eval_fields)
+    suffix = "" if spec.eval_split == "eval" else f"_{spec.eval_split}"
+    out = Path(run_dir) / f"eval_{spec.eval_task}{suffix}"
+    report_path = out / "report.json"
+    if report_path.is_file():
+        report = json.loads(report_path.read_text())
+        # Fields left to evaluate_checkpoint (None) match what it filled in.
+        filled = ("max_steps", "control_hz")
+        wanted = {k: v for k, v in dataclasses.asdict(cfg).items() if not (k in filled and v is None)}
+        saved = report.get("config", {})
+        if all(_same(saved.get(k), v) for k, v in wanted.items()):
+            return report
+    return evaluate_checkpoint(run_dir, spec.eval_task, out, cfg, progress=progress)
+
+
+def _same(a: Any, b: Any) -> bool:
+    """JSON round-trips turn tuples into lists."""
+    return list(a) == list(b) if isinstance(a, list | tuple) and isinstance(b, list | tuple) else a == b
+
+
+def result_row(run_dir: Path, spec: RunSpec, report: dict[str, Any]) -> dict[str, Any]:
+    """One line of a results table: what was trained on what, for how long, and how well it did."""
+    info = json.loads((Path(run_dir) / "run.json").read_text())
+    data = info.get("data", {})
+    s = report["summary"]
+    return {
+        "run": spec.name,
+        "label": spec.label,
+        "variant": spec.variant,
+        **dict(spec.tags),
+        "task": spec.eval_task,
+        "split": spec.eval_split,
+        "robot_demos": data.get("robot_episodes"),
+        "human_demos": data.get("human_episodes"),
+        "steps": info.get("step"),
+        "seed": info.get("seed"),
+        "train_min": round(info.get("wall_s", 0.0) / 60, 2),
+        "eval_min": round(report.get("wall_s", 0.0) / 60, 2),
+        "metric": s["metric"],
+        "score": s["score"],
+        "ci95": s["score_ci95"],
+        "trials": s["trials"],
+        # per trial: success, or waypoints reached (task progress); pooled over seeds by the runner
+        "per_trial": [
+            (r.get("waypoints") or 0) if s["metric"] == "task_progress" else bool(r["success"])
+            for r in report.get("trials", [])
+        ],
+        "command": info.get("command"),
+        "spec": dataclasses.asdict(spec),
+    }

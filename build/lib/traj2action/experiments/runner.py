@@ -1,0 +1,275 @@
+"""Run an experiment suite: every run's collect → train → evaluate (finished steps are skipped), then a
+table, a plot, ``results.json``, and the suite's section of ``docs/results.md`` beside the paper's figures."""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from .pipeline import RunSpec, ensure_evaluated, ensure_trained, result_row
+from .suites import SCALES, suite_runs
+
+# The paper's reported figures (real-robot results and settings), shipped with the package so that a
+# clone or an installed wheel has them.
+PAPER_REFERENCE = Path(__file__).with_name("paper_reference.json")
+
+
+def load_paper_reference() -> dict[str, Any]:
+    return json.loads(PAPER_REFERENCE.read_text())
+
+
+def paper_figure(suite: str, row: dict[str, Any], paper: dict[str, Any]) -> float | None:
+    """The paper's number (percent) for the row a run reproduces, where the paper reports one."""
+    task = row["task"].upper()
+    if suite == "main":
+        return paper.get("main_results_percent", {}).get(row["label"], {}).get(task)
+    if suite == "zero-shot" and row["label"] == "traj_expert_with_human":
+        return paper.get("zero_shot_blue_tray", {}).get("success")
+    if suite == "fps" and (row.get("human_fps"), row.get("robot_fps")) == (30, 10):
+        return paper.get("trajectory_fps_best", {}).get(f"{task}_success")
+    if suite == "scaling" and row.get("human_demos") == 0:
+        return paper.get("human_data_scaling", {}).get(task, {}).get("0")
+    return None
+
+
+def collection_minutes(run_dir: Path) -> float | None:
+    """Collect + reset minutes of every dataset a run trained on, from the datasets' own episode times."""
+    from traj2action.data import Dataset
+
+    info = json.loads((Path(run_dir) / "run.json").read_text())
+    total = 0.0
+    for d in info.get("data", {}).get("datasets", []):
+        for t in Dataset(d["root"]).task_summary():
+            if t["collect_min"] is None or t["reset_min"] is None:
+                return None
+            total += t["collect_min"] + t["reset_min"]
+    return round(total, 2)
+
+
+def markdown_table(suite: str, rows: list[dict[str, Any]]) -> str:
+    extra = [k for k in ("human_fps", "robot_fps", "collect_reset_min") if any(k in r for r in rows)]
+    if any(r.get("split", "eval") != "eval" for r in rows):
+        extra.append("split")  # scores on the validation configurations (scale selection)
+    head = [
+        "run",
+        "variant",
+        "task",
+        "robot demos",
+        "human demos",
+        *extra,
+        "steps",
+        "score (95% CI)",
+        "trials",
+        "paper",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        lo, hi = r["ci95"]
+        paper = "" if r.get("paper") is None else f"{r['paper']:g}"
+        cells = [
+            r["run"],
+            r["variant"],
+            r["task"].upper(),
+            str(r["robot_demos"]),
+            str(r["human_demos"]),
+            *[str(r.get(k, "")) for k in extra],
+            str(r["steps"]),
+            f"{100 * r['score']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]",
+            str(r["trials"]),
+            paper,
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def pooled_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows of the same ``label`` and task trained from several seeds, pooled: the score over all their
+    trials with its 95% interval, each seed's score, and the seed spread (max - min)."""
+    from traj2action.eval.metrics import summarise
+
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["label"], r["task"]), []).append(r)
+    out = []
+    for (label, task), rs in groups.items():
+        if len({r.get("seed") for r in rs}) < 2 or not all(r.get("per_trial") for r in rs):
+            continue
+        metric = rs[0]["metric"]
+        trials = [v for r in rs for v in r["per_trial"]]
+        waypoints = trials if metric == "task_progress" else None
+        s = summarise(metric, [v >= 8 if metric == "task_progress" else v for v in trials], waypoints)
+        scores = [r["score"] for r in rs]
+        out.append(
+            {
+                "label": label,
+                "task": task,
+                "variant": rs[0]["variant"],
+                "seeds": [r.get("seed") for r in rs],
+                "seed_scores": scores,
+                "seed_spread": max(scores) - min(scores),
+                "score": s["score"],
+                "ci95": s["score_ci95"],
+                "trials": s["trials"],
+            }
+        )
+    return out
+
+
+def pooled_table(pooled: list[dict[str, Any]]) -> str:
+    head = ["label", "variant", "task", "seeds", "per seed", "pooled (95% CI)", "trials", "seed spread"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for p in pooled:
+        lo, hi = p["ci95"]
+        cells = [
+            p["label"],
+            p["variant"],
+            p["task"].upper(),
+            ",".join(str(x) for x in p["seeds"]),
+            " / ".join(f"{100 * v:.0f}" for v in p["seed_scores"]),
+            f"{100 * p['score']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]",
+            str(p["trials"]),
+            f"{100 * p['seed_spread']:.0f}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_suite(path: Path, suite: str, rows: list[dict[str, Any]]) -> None:
+    """Scores with 95% intervals, ours and the paper's where it reports one: success against human demos for
+    ``scaling``, the human x robot fps grid for ``fps``, one bar per run otherwise."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    wide = suite not in ("scaling", "fps")
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(rows) + 2) if wide else 5.0, 4))
+    if suite == "fps":
+        _fps_grid(fig, ax, rows)
+    else:
+        _scores(ax, suite, rows)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _scores(ax, suite: str, rows: list[dict[str, Any]]) -> None:
+    """A curve over human demos (``scaling``) or one bar per run, with the paper's figures as markers."""
+    if suite == "scaling":
+        rows = sorted(rows, key=lambda r: r["human_demos"])
+        x = [r["human_demos"] for r in rows]
+        ax.errorbar(x, [100 * r["score"] for r in rows], yerr=_err(rows), fmt="o-", capsize=4, label="ours")
+        ax.set_xlabel(f"human demos ({rows[0]['robot_demos']} robot demos, {rows[0]['task'].upper()})")
+    else:
+        x = list(range(len(rows)))
+        scores = [100 * r["score"] for r in rows]
+        ax.bar(x, scores, yerr=_err(rows), capsize=4, color="#2a7ab9", label="ours (simulation, 95% CI)")
+        ax.set_xticks(x, [r["run"] for r in rows], rotation=60, ha="right", fontsize=8)
+    paper = [(xi, r["paper"]) for xi, r in zip(x, rows, strict=True) if r.get("paper") is not None]
+    if paper:
+        ax.plot([i for i, _ in paper], [p for _, p in paper], "k_", ms=18, mew=2, label="paper (real robot)")
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("success rate / task progress (%)")
+    ax.set_title(f"experiment: {suite}")
+    ax.legend(fontsize=8)
+
+
+def _fps_grid(fig, ax, rows: list[dict[str, Any]]) -> None:
+    """Human fps (rows) x robot fps (columns), each cell its score and 95% interval."""
+    human = sorted({r["human_fps"] for r in rows}, reverse=True)
+    robot = sorted({r["robot_fps"] for r in rows}, reverse=True)
+    grid = {(r["human_fps"], r["robot_fps"]): r for r in rows}
+    cells = [[100 * grid[h, r]["score"] if (h, r) in grid else float("nan") for r in robot] for h in human]
+    image = ax.imshow(cells, cmap="viridis", vmin=0, vmax=100)
+    for (i, h), (j, r) in ((a, b) for a in enumerate(human) for b in enumerate(robot)):
+        if (h, r) in grid:
+            lo, hi = grid[h, r]["ci95"]
+            label = f"{cells[i][j]:.0f}\n[{100 * lo:.0f}, {100 * hi:.0f}]"
+            ax.text(j, i, label, ha="center", va="center", color="w", fontsize=8)
+    ax.set_xticks(range(len(robot)), [str(r) for r in robot])
+    ax.set_yticks(range(len(human)), [str(h) for h in human])
+    ax.set_xlabel("robot trajectory fps")
+    ax.set_ylabel("human trajectory fps")
+    ax.set_title(f"experiment: fps ({rows[0]['task'].upper()}, score % [95% CI])")
+    fig.colorbar(image, ax=ax, label="success (%)")
+
+
+def _err(rows: list[dict[str, Any]]) -> list[list[float]]:
+    """(2, N) distances from each score down and up to its 95% interval, in percent."""
+    return [
+        [100 * (r["score"] - r["ci95"][0]) for r in rows],
+        [100 * (r["ci95"][1] - r["score"]) for r in rows],
+    ]
+
+
+def update_results_md(path: Path, suite: str, body: str) -> None:
+    """Replace (or append) the suite's section between its markers; other sections are left alone."""
+    path = Path(path)
+    text = path.read_text() if path.exists() else "# Results\n\nGenerated by `traj2action experiment NAME`.\n"
+    start, end = f"<!-- experiment:{suite} -->", f"<!-- /experiment:{suite} -->"
+    block = f"{start}\n{body.rstrip()}\n{end}"
+    pattern = re.compile(re.escape(start) + r".*?" + re.escape(end), re.S)
+    text = (
+        pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip() + "\n\n" + block + "\n"
+    )
+    path.write_text(text)
+
+
+def run_suite(
+    suite: str,
+    out: Path,
+    scale: str = "cpu",
+    only: list[str] | None = None,
+    results_md: Path | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    specs: list[RunSpec] = suite_runs(suite, scale)
+    if only:
+        unknown = sorted(set(only) - {s.name for s in specs})
+        if unknown:
+            raise ValueError(f"unknown runs {unknown} in {suite!r}; runs: {', '.join(s.name for s in specs)}")
+        specs = [s for s in specs if s.name in only]
+    out = Path(out) / suite
+    paper = load_paper_reference()
+    t0 = time.monotonic()
+    rows = []
+    for i, spec in enumerate(specs, 1):
+        print(f"[experiment {suite}] {i}/{len(specs)} {spec.name}", file=sys.stderr)
+        runs = out.parent / spec.shared_with / "runs" if spec.shared_with else out / "runs"
+        run = ensure_trained(runs, out.parent / "data", spec, progress=progress)
+        report = ensure_evaluated(run, spec, progress=progress)
+        row = result_row(run, spec, report)
+        row["paper"] = paper_figure(suite, row, paper)
+        if suite == "substitution":
+            row["collect_reset_min"] = collection_minutes(run)
+        rows.append(row)
+    pooled = pooled_rows(rows)
+    result = {"suite": suite, "scale": scale, "scale_settings": SCALES[scale].__dict__, "rows": rows}
+    result.update(pooled=pooled, wall_s=time.monotonic() - t0)
+    out.mkdir(parents=True, exist_ok=True)  # a suite whose runs are all shared has no folder of its own yet
+    (out / "results.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
+    table = markdown_table(suite, rows)
+    if pooled:
+        table += "\n\nPooled over seeds (same data, one training seed each):\n\n" + pooled_table(pooled)
+    (out / "table.md").write_text(table + "\n")
+    plot_suite(out / "plot.png", suite, rows)
+    if results_md is not None:
+        import shutil
+
+        figure = Path(results_md).parent / "results" / f"{suite}.png"
+        figure.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / "plot.png", figure)
+        settings = ", ".join(f"{k}={v}" for k, v in SCALES[scale].__dict__.items())
+        body = (
+            f"## {suite}\n\nScale `{scale}` ({settings}). Scores in percent with 95% intervals (Wilson for "
+            f"success rates, Student-t for task progress); `paper` is the real-robot figure of the paper.\n"
+            f"Reproduce: `traj2action experiment {suite} --scale {scale}`.\n\n{table}\n\n"
+            f"![{suite}](results/{suite}.png)\n\n"
+            f"Commands of each run: `{out / 'results.json'}` (`rows[].command`).\n"
+        )
+        update_results_md(results_md, suite, body)
+    return result

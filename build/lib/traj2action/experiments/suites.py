@@ -1,0 +1,370 @@
+"""The paper's experiments as lists of runs (issue 6), at a scale this CPU can train.
+
+Every suite uses the simulation's scripted demonstrators; robot data is scarce on purpose (the paper's
+regime: a few hundred robot demos for a 2B-parameter model; here a few dozen for a small one). Each run
+carries a ``label`` naming the paper's row it reproduces, so tables put the paper's figure beside ours.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+from traj2action.config import frozen
+from traj2action.constants import TASKS
+
+from .pipeline import DataSpec, RunSpec, Scale
+
+
+@frozen
+class SuiteScale(Scale):
+    image_preset: str = "sim"  # the image-based PWB pair kept beside the state-based suite
+    image_steps: int = 1000  # with the preset's schedule (decay over 3,000 steps)
+    # The task of the scaling, substitution and fps suites. The paper runs them on PTT; at a scale where
+    # PTT sits at the floor for every variant (docs/results.md) the curves would only measure zeros.
+    curve_task: str = "ptt"
+
+
+SCALES = {
+    # A few minutes of training per run on 2 CPU cores: object poses instead of images (docs/results.md).
+    "cpu": SuiteScale(
+        robot_demos=30,
+        human_demos=90,
+        preset="sim-state",
+        steps=1500,
+        trials=50,
+        image_size=96,
+        overrides=("save_every=500", "schedule.decay_steps=1500", "torch_threads=1", "compile=true"),
+        curve_task="pwb",  # the one task these from-scratch state policies learn at 30 robot demos
+    ),
+    # Smoke test of the suite definitions.
+    "tiny": SuiteScale(
+        robot_demos=2,
+        human_demos=2,
+        preset="tiny",
+        steps=2,
+        trials=2,
+        image_size=32,
+        overrides=("save_every=2",),
+    ),
+}
+
+
+def _data(task: str, who: str, n: int, scale: SuiteScale, tray: str | None = None) -> DataSpec:
+    # Human sets come from another seed than robot sets, so the two never replay one episode layout.
+    seed = 1 if who == "human" else 0
+    return DataSpec(task=task, embodiment=who, episodes=n, seed=seed, image_size=scale.image_size, tray=tray)
+
+
+def _run(scale: SuiteScale, name: str, label: str, variant: str, task: str, robot, human=(), **kw) -> RunSpec:
+    return RunSpec(
+        name=name,
+        label=label,
+        preset=scale.preset,
+        variant=variant,
+        robot=tuple(robot),
+        human=tuple(human),
+        eval_task=task,
+        steps=scale.steps,
+        overrides=(*scale.overrides, *kw.pop("overrides", ())),
+        trials=scale.trials,
+        **kw,
+    )
+
+
+def suite_main(scale: SuiteScale) -> list[RunSpec]:
+    """Baseline / +trajectory expert (robot only) / +trajectory expert + human / naive co-training, per task,
+    the same robot data for every variant."""
+    runs = []
+    for task in TASKS:
+        robot = [_data(task, "robot", scale.robot_demos, scale)]
+        human = [_data(task, "human", scale.human_demos, scale)]
+        runs += [
+            _run(scale, f"{task}_baseline", "baseline_pi0", "baseline", task, robot),
+            _run(scale, f"{task}_traj_robot", "traj_expert_robot_only", "traj2action", task, robot),
+            _run(scale, f"{task}_traj_human", "traj_expert_with_human", "traj2action", task, robot, human),
+            _run(scale, f"{task}_naive", "naive_cotrain", "naive_cotrain", task, robot, human),
+        ]
+    # Images (the paper's setting) on PWB only: this CPU trains the image preset ~5x slower (docs/results.md).
+    robot = [_data("pwb", "robot", scale.robot_demos, scale)]
+    human = [_data("pwb", "human", scale.human_demos, scale)]
+    image = {"preset": scale.image_preset, "steps": scale.image_steps}
+    runs += [
+        dataclasses.replace(
+            _run(scale, "pwb_img_baseline", "baseline_pi0", "baseline", "pwb", robot), **image
+        ),
+        dataclasses.replace(
+            _run(scale, "pwb_img_traj_human", "traj_expert_with_human", "traj2action", "pwb", robot, human),
+            **image,
+        ),
+    ]
+    return runs
+
+
+def _from_main(scale: SuiteScale, name: str, **fields) -> RunSpec:
+    """``main``'s run ``name`` under another suite's label and tags: the same command, so it is trained and
+    evaluated once, in ``main``'s folder, and both tables quote the same result."""
+    spec = next(s for s in suite_main(scale) if s.name == name)
+    return dataclasses.replace(spec, shared_with="main", **fields)
+
+
+def suite_scaling(scale: SuiteScale) -> list[RunSpec]:
+    """Success as human demos grow from 0 to all, at fixed robot data (both ends are ``main``'s runs)."""
+    task = scale.curve_task
+    robot = [_data(task, "robot", scale.robot_demos, scale)]
+    runs = [_from_main(scale, f"{task}_traj_robot", label="human_0", tags=(("human_demos", 0),))]
+    for n in sorted({max(1, round(scale.human_demos * frac)) for frac in (0.25, 0.5)} - {scale.human_demos}):
+        human = [_data(task, "human", n, scale)]
+        runs.append(
+            _run(
+                scale,
+                f"{task}_human_{n}",
+                f"human_{n}",
+                "traj2action",
+                task,
+                robot,
+                human,
+                tags=(("human_demos", n),),
+            )
+        )
+    n = scale.human_demos
+    runs.append(_from_main(scale, f"{task}_traj_human", label=f"human_{n}", tags=(("human_demos", n),)))
+    return runs
+
+
+def suite_substitution(scale: SuiteScale) -> list[RunSpec]:
+    """Fewer robot demos plus human demos against robot-only; collection minutes come from the datasets.
+    The robot-only rows are ``main``'s runs."""
+    task = scale.curve_task
+    fewer = [_data(task, "robot", max(1, round(scale.robot_demos * 270 / 408)), scale)]  # the paper's 270/408
+    runs = [
+        _from_main(scale, f"{task}_baseline", label="baseline"),
+        _from_main(scale, f"{task}_traj_robot", label="traj_expert"),
+    ]
+    for n in sorted(
+        {max(1, round(scale.human_demos * frac)) for frac in (120 / 635, 240 / 635, 1.0)}
+    ):  # paper: of 635
+        human = [_data(task, "human", n, scale)]
+        runs.append(_run(scale, f"sub_fewer_human_{n}", "traj_expert", "traj2action", task, fewer, human))
+    return runs
+
+
+def suite_fps(scale: SuiteScale) -> list[RunSpec]:
+    """The grid of human vs robot trajectory sampling fps (the datasets record at 30 fps). The training
+    default (human 30, robot 10: the paper's best) is ``main``'s run with human data."""
+    from traj2action.train.config import DataConfig
+
+    task = scale.curve_task
+    default = (DataConfig.human_trajectory_fps, DataConfig.robot_trajectory_fps)
+    robot = [_data(task, "robot", scale.robot_demos, scale)]
+    human = [_data(task, "human", scale.human_demos, scale)]
+    runs = []
+    for hf in (30, 15, 10):
+        for rf in (30, 10, 5):
+            tags = (("human_fps", hf), ("robot_fps", rf))
+            if (hf, rf) == default:
+                runs.append(_from_main(scale, f"{task}_traj_human", label=f"h{hf}_r{rf}", tags=tags))
+                continue
+            runs.append(
+                _run(
+                    scale,
+                    f"fps_h{hf}_r{rf}",
+                    f"h{hf}_r{rf}",
+                    "traj2action",
+                    task,
+                    robot,
+                    human,
+                    overrides=(f"data.human_trajectory_fps={hf}", f"data.robot_trajectory_fps={rf}"),
+                    tags=tags,
+                )
+            )
+    return runs
+
+
+def blue_tray_configs() -> tuple[int, ...]:
+    from traj2action.sim import eval_configs
+
+    return tuple(k for k, c in enumerate(eval_configs("ptt")) if c.tray == "blue")
+
+
+def suite_zero_shot(scale: SuiteScale) -> list[RunSpec]:
+    """PTT with robot demos for the yellow tray only and human demos for both; scored on blue-tray prompts."""
+    robot = [_data("ptt", "robot", scale.robot_demos, scale, tray="yellow")]
+    human = [_data("ptt", "human", scale.human_demos, scale)]
+    blue = blue_tray_configs()[: scale.trials]
+    return [
+        _run(scale, "zs_baseline", "baseline", "baseline", "ptt", robot, eval_configs=blue),
+        _run(
+            scale,
+            "zs_traj_human",
+            "traj_expert_with_human",
+            "traj2action",
+            "ptt",
+            robot,
+            human,
+            eval_configs=blue,
+        ),
+    ]
+
+
+FIDELITY_SEEDS = (0, 1, 2)
+# Each departure from the method that config can still express, undone on its own (seed 0): the fixes'
+# leave-one-out ablations. The two-clock setting and human rows without a scene are no longer expressible.
+FIDELITY_ABLATIONS = {
+    "ratio_mixing": ("data.mixing=ratio",),  # half of each batch human: fewer robot rows than the baseline
+    "no_padding_loss": ("model.loss_on_padding=false",),
+    "public_masks": (  # the public code's attention and random mask
+        "model.robot_state_attends_trajectory_state=true",
+        "model.action_attends_trajectory_state=true",
+        "model.mask_per_batch=true",
+    ),
+    "no_prefix_drop": ("model.traj_to_action_mask_prob=0",),
+}
+
+
+# Human rows beside each step's full robot batch: half as many as robot rows (32 + 32 rows train at ~1.8 s a
+# step on this CPU); every run with human data sees exactly the baseline's robot rows either way.
+FIDELITY_HUMAN_ROWS = ("data.human_batch_size=16",)
+FIDELITY_SCARCE_ROBOT = 15
+
+
+def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
+    """Does the trajectory expert help once the pipeline follows the method? PWB (the task learned at this
+    scale), baseline / trajectory expert robot-only / + human data over ``FIDELITY_SEEDS`` on the same data,
+    then the leave-one-out ablations of the fixes (issue 14)."""
+    task = "pwb"
+    robot = [_data(task, "robot", scale.robot_demos, scale)]
+    human = [_data(task, "human", scale.human_demos, scale)]
+    runs = []
+    for seed in FIDELITY_SEEDS:
+        kw = {"seed": seed, "tags": (("seed", seed),)}
+        runs += [
+            _run(scale, f"{task}_baseline_s{seed}", "baseline_pi0", "baseline", task, robot, **kw),
+            _run(
+                scale,
+                f"{task}_traj_robot_s{seed}",
+                "traj_expert_robot_only",
+                "traj2action",
+                task,
+                robot,
+                **kw,
+            ),
+            _run(
+                scale,
+                f"{task}_traj_human_s{seed}",
+                "traj_expert_with_human",
+                "traj2action",
+                task,
+                robot,
+                human,
+                overrides=FIDELITY_HUMAN_ROWS,
+                **kw,
+            ),
+        ]
+    # Scarce robot data beside the same human data (the paper's regime, where human demos are the cheap
+    # part): half the robot demos, so the baseline is off its ceiling. Fixed before any run, not tuned.
+    scarce = [_data(task, "robot", FIDELITY_SCARCE_ROBOT, scale)]
+    for seed in FIDELITY_SEEDS:
+        kw = {"seed": seed, "tags": (("seed", seed),)}
+        runs += [
+            _run(
+                scale,
+                f"{task}_r{FIDELITY_SCARCE_ROBOT}_baseline_s{seed}",
+                "baseline_pi0_scarce",
+                "baseline",
+                task,
+                scarce,
+                **kw,
+            ),
+            _run(
+                scale,
+                f"{task}_r{FIDELITY_SCARCE_ROBOT}_traj_human_s{seed}",
+                "traj_expert_with_human_scarce",
+                "traj2action",
+                task,
+                scarce,
+                human,
+                overrides=FIDELITY_HUMAN_ROWS,
+                **kw,
+            ),
+        ]
+    # A study beyond the paper: the plan runs ahead of the actions in flow time (ModelConfig), to test
+    # whether shared time is why the action expert ignores the plan's content (docs/results.md).
+    runs.append(
+        _run(
+            scale,
+            f"{task}_traj_human_lead05",
+            "study_trajectory_time_lead_0.5",
+            "traj2action",
+            task,
+            robot,
+            human,
+            overrides=(*FIDELITY_HUMAN_ROWS, "model.trajectory_time_lead=0.5"),
+            seed=0,
+            tags=(("seed", 0),),
+        )
+    )
+    for name, overrides in FIDELITY_ABLATIONS.items():
+        extra = () if name == "ratio_mixing" else FIDELITY_HUMAN_ROWS
+        runs.append(
+            _run(
+                scale,
+                f"{task}_traj_human_{name}",
+                f"ablation_{name}",
+                "traj2action",
+                task,
+                robot,
+                human,
+                overrides=(*extra, *overrides),
+                seed=0,
+                tags=(("seed", 0),),
+            )
+        )
+    return runs
+
+
+# Robot demos per task whose robot-only baselines ``select`` compares (issue 15: each task's baseline must
+# land between about 15% and 70%, chosen on validation configurations before any other variant is trained).
+SELECT_ROBOT_DEMOS = (15, 30)
+
+
+def suite_select(scale: SuiteScale) -> list[RunSpec]:
+    """Scale selection: the robot-only baseline of every task at each of ``SELECT_ROBOT_DEMOS``, scored on
+    the validation configurations (never the evaluation ones), so the scale of ``main`` is chosen from the
+    baseline alone. Runs at the scale's own robot-demo count share ``main``'s data and training."""
+    runs = []
+    for task in TASKS:
+        for n in sorted({*SELECT_ROBOT_DEMOS, scale.robot_demos}):
+            robot = [_data(task, "robot", n, scale)]
+            runs.append(
+                _run(
+                    scale,
+                    f"{task}_baseline" if n == scale.robot_demos else f"{task}_r{n}_baseline",
+                    f"baseline_robot_{n}",
+                    "baseline",
+                    task,
+                    robot,
+                    eval_split="val",
+                    shared_with="main" if n == scale.robot_demos else "",
+                )
+            )
+    return runs
+
+
+SUITES: dict[str, Callable[[SuiteScale], list[RunSpec]]] = {
+    "select": suite_select,
+    "fidelity": suite_fidelity,
+    "main": suite_main,
+    "scaling": suite_scaling,
+    "substitution": suite_substitution,
+    "fps": suite_fps,
+    "zero-shot": suite_zero_shot,
+}
+
+
+def suite_runs(name: str, scale: str) -> list[RunSpec]:
+    if name not in SUITES:
+        raise ValueError(f"unknown experiment {name!r}; experiments: {', '.join(SUITES)}")
+    if scale not in SCALES:
+        raise ValueError(f"unknown scale {scale!r}; scales: {', '.join(SCALES)}")
+    return SUITES[name](SCALES[scale])

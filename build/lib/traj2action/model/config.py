@@ -1,0 +1,189 @@
+"""Model configs and the named presets (DESIGN.md section 4).
+
+A preset fixes the architecture; ``traj2action.config.override`` changes fields (``variant=baseline``,
+``traj_to_action_mask_prob=0``) without copying code. Every shape the weights depend on lives here, so a
+checkpoint's ``config.json`` is enough to rebuild the network.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Literal
+
+from traj2action import constants as C
+from traj2action.config import ConfigError, Registry, frozen
+
+Variant = Literal["baseline", "traj2action", "naive_cotrain", "shared_expert"]
+VARIANTS: tuple[str, ...] = ("baseline", "traj2action", "naive_cotrain", "shared_expert")
+
+
+@frozen
+class GemmaConfig:
+    """One Gemma-style decoder stack (the VLM or an expert). All stacks of a model share the head layout."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int = 8
+    num_kv_heads: int = 1
+    head_dim: int = 256
+    # "tanh" is Gemma's GELU; "none" (exact GELU) is ~4x cheaper on CPU, for stacks trained from scratch.
+    gelu_approximate: Literal["tanh", "none"] = "tanh"
+
+
+@frozen
+class VisionConfig:
+    """A SigLIP-style ViT: patch conv, learned position embedding, pre-norm blocks, final LayerNorm."""
+
+    image_size: int = 224
+    patch_size: int = 14
+    width: int = 1152
+    depth: int = 27
+    mlp_dim: int = 4304
+    num_heads: int = 16
+    gelu_approximate: Literal["tanh", "none"] = "tanh"
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+
+@frozen
+class ModelConfig:
+    """The whole policy: which variant, which prefix inputs, which stacks, which training masks."""
+
+    variant: Variant = "traj2action"
+    vision: VisionConfig = VisionConfig()
+    vlm: GemmaConfig = GemmaConfig(width=2048, depth=18, mlp_dim=16384)
+    expert: GemmaConfig = GemmaConfig(width=1024, depth=18, mlp_dim=4096)
+    # Prefix inputs: camera images (SigLIP tokens), language tokens, optional environment-state tokens.
+    cameras: tuple[str, ...] = C.CAMERAS
+    use_images: bool = True
+    environment_state_dim: int = 0  # 0: no environment-state tokens
+    environment_state_tokens: int = 4
+    # Language: "paligemma" reads tokenizer.json from tokenizer_path; "bytes" is the built-in UTF-8 tokenizer.
+    tokenizer: Literal["paligemma", "bytes"] = "paligemma"
+    tokenizer_path: str | None = None
+    vocab_size: int = 257152
+    max_token_len: int = 48
+    # Chunks and padded dims.
+    chunk: int = C.CHUNK
+    state_dim: int = C.STATE_DIM
+    action_dim: int = C.ACTION_DIM
+    trajectory_dim: int = C.TRAJECTORY_DIM
+    max_state_dim: int = C.MAX_DIM
+    max_action_dim: int = C.MAX_DIM
+    max_trajectory_dim: int = C.MAX_DIM
+    # Flow matching.
+    num_steps: int = 10
+    time_beta_alpha: float = 1.5
+    time_beta_beta: float = 1.0
+    time_scale: float = 0.999
+    time_offset: float = 0.001
+    min_period: float = 4e-3
+    max_period: float = 4.0
+    # Training masks. The public implementation draws the random mask once per batch and lets the action
+    # side (S and A) attend the trajectory-state token; all off by default (DESIGN.md section 4).
+    traj_to_action_mask_prob: float = 0.2
+    mask_per_batch: bool = False
+    robot_state_attends_trajectory_state: bool = False
+    action_attends_trajectory_state: bool = False
+    # Loss. L = trajectory_loss_weight * L_traj + action_loss_weight * L_action (the public code's 32-dim
+    # padded mean comes to about 3:7). Padded steps (a chunk past the episode end, holding still) are
+    # supervised unless loss_on_padding is off: the action expert sees the plan's padded points in training
+    # and must see learned ones at sampling (DESIGN.md, padding in time).
+    # Flow time of the trajectory chunk: the paper denoises both chunks with one t (0). With a lead l > 0
+    # the plan runs ahead: at action time t it is at max((t - l) / (1 - l), time_offset), clean once the
+    # actions reach t = l (a departure from the paper, for studying whether the actions follow the plan).
+    trajectory_time_lead: float = 0.0
+    trajectory_loss_weight: float = 1.0
+    action_loss_weight: float = 1.0
+    loss_on_padding: bool = True
+    # The rate (Hz) the action chunk executes at: the robot trajectory's fps it was trained on (the trainer
+    # sets it from data.robot_trajectory_fps); evaluation, ``run`` and ``serve`` execute at this rate.
+    control_hz: float = 10.0
+    freeze_vision: bool = False
+
+    @property
+    def has_trajectory_expert(self) -> bool:
+        return self.variant in ("traj2action", "shared_expert")
+
+    def validate(self) -> ModelConfig:
+        """Fail early, naming the field, on shapes the network cannot be built with."""
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"variant {self.variant!r} is not one of {VARIANTS}")
+        for name in ("num_heads", "num_kv_heads", "head_dim"):
+            if getattr(self.vlm, name) != getattr(self.expert, name):
+                raise ConfigError(f"vlm.{name} and expert.{name} must match (one attention over all blocks)")
+        if self.vlm.num_heads % self.vlm.num_kv_heads:
+            raise ConfigError("vlm.num_heads must be a multiple of vlm.num_kv_heads")
+        if self.use_images and (not self.cameras or self.vision.image_size % self.vision.patch_size):
+            raise ConfigError("use_images needs cameras and vision.image_size divisible by vision.patch_size")
+        if self.vision.width % self.vision.num_heads:
+            raise ConfigError("vision.width must be a multiple of vision.num_heads")
+        if not self.use_images and self.environment_state_dim <= 0:
+            raise ConfigError("a model without images needs environment_state_dim > 0")
+        for dim, max_dim in (("state_dim", "max_state_dim"), ("action_dim", "max_action_dim")):
+            if getattr(self, dim) > getattr(self, max_dim):
+                raise ConfigError(f"{dim} exceeds {max_dim}")
+        if self.trajectory_dim > self.max_trajectory_dim:
+            raise ConfigError("trajectory_dim exceeds max_trajectory_dim")
+        if not 0.0 <= self.traj_to_action_mask_prob <= 1.0:
+            raise ConfigError("traj_to_action_mask_prob must be in [0, 1]")
+        if not 0.0 <= self.trajectory_time_lead < 1.0:
+            raise ConfigError(f"trajectory_time_lead must be in [0, 1), got {self.trajectory_time_lead}")
+        for name in ("trajectory_loss_weight", "action_loss_weight"):
+            w = getattr(self, name)
+            if not 0.0 <= w < float("inf"):
+                raise ConfigError(f"{name} must be finite and >= 0, got {w}")
+        if not 0.0 < self.control_hz < float("inf"):
+            raise ConfigError(f"control_hz must be finite and > 0, got {self.control_hz}")
+        if self.tokenizer == "paligemma" and self.tokenizer_path is None:
+            raise ConfigError(
+                "tokenizer=paligemma needs tokenizer_path (a local directory with tokenizer.json)"
+            )
+        return self
+
+
+MODEL_PRESETS: Registry = Registry("model")
+
+# PaliGemma 2B (SigLIP So400m/14 at 224 px + Gemma 2B) and Gemma-300M-class experts: the pi0 shapes.
+# tokenizer_path must be set to a local PaliGemma tokenizer directory (override tokenizer_path=DIR).
+MODEL_PRESETS.register("pi0", ModelConfig())
+
+# Trains from scratch on CPU in the simulation: 96 px images, 12 px patches (64 tokens a camera),
+# byte tokenizer. Sized from DESIGN.md section 8 and measured (docs/model.md).
+_SMALL = ModelConfig(
+    vision=VisionConfig(
+        image_size=96, patch_size=12, width=192, depth=4, mlp_dim=768, num_heads=4, gelu_approximate="none"
+    ),
+    vlm=GemmaConfig(width=256, depth=4, mlp_dim=1024, num_heads=4, head_dim=64, gelu_approximate="none"),
+    expert=GemmaConfig(width=128, depth=4, mlp_dim=512, num_heads=4, head_dim=64, gelu_approximate="none"),
+    tokenizer="bytes",
+    vocab_size=258,
+    max_token_len=64,
+)
+MODEL_PRESETS.register("small", _SMALL)
+
+# Same backbone, no images: environment-state tokens + language in the prefix, for fast CPU experiments.
+MODEL_PRESETS.register("small-state", replace(_SMALL, use_images=False, environment_state_dim=32))
+
+# For tests: seconds on CPU.
+MODEL_PRESETS.register(
+    "tiny",
+    ModelConfig(
+        vision=VisionConfig(image_size=32, patch_size=8, width=32, depth=1, mlp_dim=64, num_heads=2),
+        vlm=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16),
+        expert=GemmaConfig(width=16, depth=2, mlp_dim=32, num_heads=2, num_kv_heads=1, head_dim=16),
+        tokenizer="bytes",
+        vocab_size=258,
+        max_token_len=16,
+        chunk=8,
+        max_state_dim=12,
+        max_action_dim=10,
+        max_trajectory_dim=6,
+        num_steps=4,
+        environment_state_dim=6,
+        environment_state_tokens=2,
+    ),
+)

@@ -1,0 +1,221 @@
+"""Record scripted demonstrations into a dataset of one embodiment (DESIGN.md section 3).
+
+Robot episodes store the left and wrist cameras, the state, the endpoint, the object poses and the action
+``a_t = (pose_delta(EE_t, EE_{t+1}), gripper command_t)``. Human episodes store the left and hand ("ego")
+cameras, the endpoint, the object poses relative to it (the robot's layout), the 21 3D keypoints, the top / side_left / side_right views, and the keypoints
+projected into every static camera; ``meta/cameras.json`` holds those cameras' intrinsics and extrinsics.
+Failed attempts are discarded and counted.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from traj2action.constants import (
+    ACTION,
+    CAMERAS,
+    ENVIRONMENT_STATE,
+    HAND_KEYPOINTS_3D,
+    IMAGE_PREFIX,
+    STATE,
+    TRAJECTORY_STATE,
+)
+from traj2action.errors import RunError
+from traj2action.geometry import pose_delta
+from traj2action.sim.env import SimEnv
+from traj2action.sim.experts import make_expert
+from traj2action.sim.scene import STATIC_CAMERAS
+
+HUMAN_EXTRA_CAMERAS = ("top", "side_left", "side_right")
+KEYPOINTS_2D_PREFIX = "observation.hand.keypoints_2d."
+CAMERAS_META = "meta/cameras.json"
+# Modelled reset effort per episode (s): a fixed part (robot: drive the arm back with the SpaceMouse) and
+# a part per object the demonstration moved, which someone has to put back.
+# Bumped whenever the simulation records different demonstrations for the same seed; the experiment
+# pipeline recollects datasets of an older version (2: the servo closes each period's pose error; 3: the
+# state quaternion keeps the sign of constants.STATE_QUAT_REFERENCE's hemisphere; 4: environment-state
+# positions are relative to the endpoint; 5: human episodes record the environment state too).
+SIM_VERSION = 5
+RESET_BASE_S = {"robot": 8.0, "human": 0.6}
+RESET_PER_OBJECT_S = {"robot": 6.0, "human": 1.5}
+
+
+def project(points: np.ndarray, camera: dict) -> np.ndarray:
+    """(N, 3) world points -> (N, 2) pixel coordinates (OpenCV convention) for a cameras.json entry."""
+    world_from_cam = np.asarray(camera["world_from_camera"])
+    k = np.asarray(camera["K"])
+    cam = (points - world_from_cam[:3, 3]) @ world_from_cam[:3, :3]
+    uvw = cam @ k.T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+def _features(env: SimEnv, image_size: int) -> dict:
+    from traj2action.data import human_features, robot_features
+
+    if env.embodiment == "robot":
+        return robot_features(image_size, CAMERAS, environment_state_dim=env.environment_state_dim)
+    extra = {HAND_KEYPOINTS_3D: {"dtype": "float32", "shape": [21, 3], "names": None}}
+    for cam in STATIC_CAMERAS:
+        extra[f"{KEYPOINTS_2D_PREFIX}{cam}"] = {"dtype": "float32", "shape": [21, 2], "names": None}
+    return human_features(
+        image_size,
+        CAMERAS,
+        extra_cameras=HUMAN_EXTRA_CAMERAS,
+        extra=extra,
+        environment_state_dim=env.environment_state_dim,
+    )
+
+
+def _run_episode(env: SimEnv, seed: int, tray: str | None) -> tuple[list[dict], list[float], dict]:
+    """One scripted attempt: (observations incl. the final one, gripper commands, final info)."""
+    env.reset(seed=seed, options={"tray": tray} if tray else None)
+    expert = make_expert(env, np.random.default_rng(seed))
+    obs = env.observe(render=True)
+    frames, grips = [obs], []
+    while True:
+        action = expert.act()
+        obs, _, terminated, truncated, info = env.step(action)
+        frames.append(obs)
+        grips.append(float(action[6]))
+        if terminated or truncated:
+            return frames, grips, info
+
+
+def _robot_rows(frames: list[dict], grips: list[float]) -> list[dict]:
+    rows = []
+    for t, obs in enumerate(frames):
+        s = obs[STATE]
+        if t + 1 < len(frames):
+            nxt = frames[t + 1][STATE]
+            delta = pose_delta(s[:3], s[3:7], nxt[:3], nxt[3:7])
+            grip = grips[t]
+        else:
+            delta, grip = np.zeros(6), grips[-1]
+        rows.append(
+            {
+                f"{IMAGE_PREFIX}left": obs[f"{IMAGE_PREFIX}left"],
+                f"{IMAGE_PREFIX}ego": obs[f"{IMAGE_PREFIX}ego"],
+                STATE: s,
+                TRAJECTORY_STATE: obs[TRAJECTORY_STATE],
+                ENVIRONMENT_STATE: obs[ENVIRONMENT_STATE],
+                ACTION: np.concatenate([delta, [grip]]).astype(np.float32),
+            }
+        )
+    return rows
+
+
+def _human_rows(frames: list[dict], cameras: dict) -> list[dict]:
+    rows = []
+    for obs in frames:
+        kp = obs[HAND_KEYPOINTS_3D]
+        row = {f"{IMAGE_PREFIX}{c}": obs[f"{IMAGE_PREFIX}{c}"] for c in (*CAMERAS, *HUMAN_EXTRA_CAMERAS)}
+        row[TRAJECTORY_STATE] = obs[TRAJECTORY_STATE]
+        row[ENVIRONMENT_STATE] = obs[ENVIRONMENT_STATE]  # the robot's layout, relative to the hand's endpoint
+        row[HAND_KEYPOINTS_3D] = kp
+        for cam in STATIC_CAMERAS:
+            row[f"{KEYPOINTS_2D_PREFIX}{cam}"] = project(kp.astype(np.float64), cameras[cam]).astype(
+                np.float32
+            )
+        rows.append(row)
+    return rows
+
+
+def _reset_time(env: SimEnv, frames: list[dict]) -> float:
+    """Modelled time to put the scene back: base + per displaced object."""
+
+    def position(frame: dict, i: int) -> np.ndarray:  # environment-state positions are endpoint-relative
+        return frame[ENVIRONMENT_STATE][7 * i : 7 * i + 3] + frame[TRAJECTORY_STATE]
+
+    moved = sum(
+        np.linalg.norm(position(frames[-1], i) - position(frames[0], i)) > 0.01
+        for i, name in enumerate(env.task.bodies)
+        if name in env.task.free_bodies
+    )
+    return RESET_BASE_S[env.embodiment] + RESET_PER_OBJECT_S[env.embodiment] * moved
+
+
+def collect(
+    task: str,
+    embodiment: str = "robot",
+    episodes: int = 10,
+    out_dir: str | Path = "data/sim",
+    seed: int = 0,
+    image_size: int = 96,
+    fps: int = 30,
+    tray: str | None = None,
+    max_attempts: int | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Write ``episodes`` successful scripted demonstrations; returns a summary (counts, timing).
+
+    ``tray`` restricts PTT to one target tray (the zero-shot experiment). At most ``max_attempts``
+    (default 3x episodes) are tried; failures are discarded and counted.
+    """
+    from traj2action.data import DatasetWriter
+
+    out_dir = Path(out_dir)
+    cameras = (*CAMERAS, *HUMAN_EXTRA_CAMERAS) if embodiment == "human" else CAMERAS
+    env = SimEnv(
+        task, embodiment=embodiment, image_size=image_size, control_hz=fps, render=True, cameras=cameras
+    )
+    if tray is not None and env.task.name != "ptt":
+        raise ValueError(f"--tray only applies to ptt, not {task!r}")
+    writer = DatasetWriter.create(
+        out_dir,
+        fps=fps,
+        embodiment=embodiment,
+        features=_features(env, image_size),
+        robot_type="franka" if embodiment == "robot" else "human_hand",
+        overwrite=overwrite,
+    )
+    camera_params = env.camera_parameters()
+    seeds = np.random.SeedSequence(seed).generate_state(max_attempts or 3 * episodes)
+    saved, failures, frames_total, t0 = 0, 0, 0, time.perf_counter()
+    bar = tqdm(total=episodes, desc=f"{task} {embodiment}", unit="demo", disable=not progress)
+    try:
+        for s in seeds:
+            if saved >= episodes:
+                break
+            frames, grips, info = _run_episode(env, int(s), tray)
+            if not info["success"]:
+                failures += 1
+                bar.set_postfix(failed=failures)
+                continue
+            rows = _robot_rows(frames, grips) if embodiment == "robot" else _human_rows(frames, camera_params)
+            for row in rows:
+                writer.add_frame(row)
+            writer.save_episode(
+                task=env.task_text, collect_time_s=len(rows) / fps, reset_time_s=_reset_time(env, frames)
+            )
+            saved += 1
+            frames_total += len(rows)
+            bar.update(1)
+    finally:
+        bar.close()
+        writer.close()
+        env.close()
+    (out_dir / CAMERAS_META).write_text(
+        json.dumps({"convention": "opencv", "cameras": camera_params}, indent=1)
+    )
+    if saved < episodes:
+        raise RunError(
+            f"only {saved} of {episodes} {task} {embodiment} demos succeeded in {len(seeds)} attempts "
+            f"({failures} failures); the saved ones are in {out_dir}"
+        )
+    wall = time.perf_counter() - t0
+    return {
+        "task": env.task.name,
+        "embodiment": embodiment,
+        "episodes": saved,
+        "failures": failures,
+        "frames": frames_total,
+        "wall_s": round(wall, 2),
+        "demos_per_min": round(60 * saved / wall, 2),
+        "out_dir": str(out_dir),
+    }

@@ -1,0 +1,1 @@
+"""Training: configs and presets, the Accelerate loop, the schedule, resumable atomic checkpoints."""

@@ -1,0 +1,346 @@
+"""The training loop: HF Accelerate (one CPU, one GPU, or ``accelerate launch`` over many), AdamW with the
+paper's schedule, bf16 autocast, gradient accumulation, resumable atomic checkpoints, TensorBoard logs.
+
+Rerunning the command of a killed run resumes from its latest complete checkpoint. Everything random is
+either restored (RNG states) or a pure function of the step (the batch indices), so on the CPU a resumed
+run ends with exactly the weights of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import importlib.util
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from traj2action.config import ConfigError, diff, from_dict, to_dict
+
+from . import checkpoint as ck
+from .config import RESUMABLE_FIELDS, TrainConfig
+from .data import TrainingData
+from .optim import build_optimizer, build_scheduler
+from .rng import rng_state, seed_everything, set_rng_state
+from .sampler import StepBatchSampler
+
+RUN_INFO = "run.json"
+METRICS = "metrics.jsonl"  # one JSON line per logged step: step, losses, lr, grad_norm, samples_per_s
+
+
+class _Loss(nn.Module):
+    """Routes ``forward`` to ``policy.compute_loss`` so DDP sees a normal forward pass."""
+
+    def __init__(self, policy: nn.Module):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        return self.policy.compute_loss(batch)
+
+
+def _attention_kernels(device: torch.device) -> contextlib.AbstractContextManager:
+    """On CPU, SDPA's math path for the attention that still calls SDPA while training (the vision
+    encoder; the expert stacks use ``model.backbone.attention``): the fused CPU kernel's backward is slower."""
+    if device.type != "cpu":
+        return contextlib.nullcontext()
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    return sdpa_kernel(SDPBackend.MATH)
+
+
+def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def check_resume_config(run_dir: Path, cfg: TrainConfig, data_summary: Mapping[str, Any]) -> None:
+    """Refuse to resume a run with a different training setup or different data (naming what differs)."""
+    saved_path = Path(run_dir) / ck.TRAIN_CONFIG
+    if not saved_path.exists():
+        if Path(run_dir).is_dir() and any(Path(run_dir).iterdir()):
+            raise ConfigError(
+                f"{run_dir} exists and is not a training run (no {ck.TRAIN_CONFIG}); choose another --out"
+            )
+        return
+    try:
+        saved = from_dict(TrainConfig, json.loads(saved_path.read_text()))
+    except ConfigError as e:  # a field this version no longer has (e.g. data.robot_fps)
+        raise ConfigError(
+            f"{saved_path}: {e}; the run was made by another traj2action version, use a new --out"
+        ) from e
+    changed = [d for d in diff(saved, cfg) if d.split(":")[0] not in RESUMABLE_FIELDS]
+    if changed:
+        raise ConfigError(
+            f"{run_dir} holds a run with a different config; use a new --out or the same settings. "
+            f"Differences (saved != now): {'; '.join(changed)}"
+        )
+    info_path = Path(run_dir) / RUN_INFO
+    if info_path.exists():
+        before = json.loads(info_path.read_text()).get("data", {}).get("datasets")
+        now = data_summary.get("datasets")
+        if before is not None and before != now:
+            raise ConfigError(f"{run_dir} was trained on other datasets: {before} != {now}")
+
+
+def _truncate_metrics(run_dir: Path, step: int) -> None:
+    """Drop metric lines logged after the checkpoint a run resumes from (those steps are replayed)."""
+    path = Path(run_dir) / METRICS
+    if not path.exists():
+        return
+    keep = [
+        line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step
+    ]
+    path.write_text("".join(line + "\n" for line in keep))
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, float]]:
+    path = Path(run_dir) / METRICS
+    return (
+        [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    )
+
+
+def _write_run_info(run_dir: Path, info: dict[str, Any]) -> None:
+    tmp = Path(run_dir) / f".{RUN_INFO}.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(info, indent=2) + "\n")
+    os.replace(tmp, Path(run_dir) / RUN_INFO)
+
+
+def _read_run_info(run_dir: Path) -> dict[str, Any]:
+    path = Path(run_dir) / RUN_INFO
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+@dataclasses.dataclass
+class TrainResult:
+    run_dir: Path
+    checkpoint: Path
+    step: int
+    resumed_from: int
+    wall_s: float
+    last_losses: dict[str, float]
+
+
+def train(
+    cfg: TrainConfig,
+    run_dir: str | Path,
+    data: TrainingData,
+    command: str | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Train (or resume) the run in ``run_dir`` on ``data`` up to ``cfg.steps`` optimiser steps."""
+    from accelerate import Accelerator
+
+    from traj2action.model.checkpoint import load_pretrained, save_pretrained
+    from traj2action.model.policy import build_policy
+
+    cfg.validate()
+    run_dir = Path(run_dir)
+    check_resume_config(run_dir, cfg, data.summary)
+    if "wandb" in cfg.log_with and importlib.util.find_spec("wandb") is None:
+        raise ConfigError("log_with=wandb needs the wandb package: pip install 'traj2action[wandb]'")
+    kwargs: dict[str, Any] = {}
+    if cfg.log_with:
+        kwargs.update(log_with=list(cfg.log_with), project_dir=str(run_dir / "logs"))
+    accelerator = Accelerator(mixed_precision=cfg.mixed_precision, **kwargs)
+    main = accelerator.is_main_process
+    world = accelerator.num_processes
+    mixture = data.mixture(cfg)
+    rows = mixture.batch_size  # rows per step: batch_size, plus the human rows beside it
+    if rows % (cfg.grad_accum * world):
+        raise ConfigError(
+            f"a step's {rows} rows must be divisible by grad_accum={cfg.grad_accum} x processes={world}"
+        )
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        ck.remove_stale(run_dir)
+        (run_dir / ck.TRAIN_CONFIG).write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+    accelerator.wait_for_everyone()
+
+    if cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
+    latest = ck.latest_checkpoint(run_dir)
+    seed_everything(cfg.seed + accelerator.process_index)
+    if latest is not None:
+        policy = load_pretrained(latest / ck.PRETRAINED)
+        state = ck.load_training_state(latest)
+        start = int(state["step"])
+    else:
+        policy = build_policy(cfg.model, data.stats)
+        state, start = None, 0
+    info = _read_run_info(run_dir) if main else {}
+    if start >= cfg.steps and latest is not None:
+        if main:
+            print(
+                f"[train] {run_dir}: already at step {start} >= steps={cfg.steps}; nothing to do",
+                file=sys.stderr,
+            )
+        return TrainResult(run_dir, latest, start, start, 0.0, info.get("last_losses", {}))
+
+    optimizer = build_optimizer(list(policy.parameters()), cfg.optim)
+    scheduler = build_scheduler(optimizer, cfg.optim, cfg.schedule)
+    if state is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        set_rng_state(state["rng"][min(accelerator.process_index, len(state["rng"]) - 1)])
+    loss_module = _Loss(policy)
+    if cfg.compile:  # forward and backward through torch.compile (inductor); the first steps compile
+        import torch._inductor.config as inductor_config
+
+        # The flow-matching noise and times then come from torch's generator as in eager mode, so a
+        # compiled run draws the same samples (and resumes as exactly) as an eager one.
+        inductor_config.fallback_random = True
+        loss_module.forward = torch.compile(loss_module.forward, dynamic=False)
+    model, optimizer = accelerator.prepare(loss_module, optimizer)
+
+    sampler = StepBatchSampler(
+        mixture,
+        cfg.seed,
+        start_step=start,
+        grad_accum=cfg.grad_accum,
+        rank=accelerator.process_index,
+        world_size=world,
+    )
+    loader = DataLoader(
+        data.dataset,
+        batch_sampler=sampler,
+        num_workers=cfg.num_workers,
+        collate_fn=data.collate,
+        persistent_workers=cfg.num_workers > 0,
+        pin_memory=accelerator.device.type == "cuda",
+        # Its own generator: creating the iterator must not draw from the global RNG the model uses.
+        generator=torch.Generator().manual_seed(cfg.seed * 1_000_003 + start),
+    )
+    if cfg.log_with:
+        accelerator.init_trackers("train")
+
+    if main:
+        _truncate_metrics(run_dir, start)
+        info.setdefault("command", command)
+        info.setdefault("started", time.strftime("%Y-%m-%dT%H:%M:%S"))
+        info.update(
+            seed=cfg.seed,
+            data=dict(data.summary),
+            status="running",
+            processes=world,
+            device=str(accelerator.device),
+            mixed_precision=cfg.mixed_precision,
+        )
+        info.setdefault("segments", []).append({"from_step": start, "to_step": None, "wall_s": None})
+        _write_run_info(run_dir, info)
+
+    def save(step: int) -> Path:
+        training_state = {
+            "step": step,
+            "samples_seen": step * rows,
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "rng": [rng_state()],
+        }
+        gathered = accelerator.gather_for_metrics([training_state["rng"][0]], use_gather_object=True)
+        training_state["rng"] = list(gathered)
+        path = run_dir / ck.CHECKPOINTS / ck.step_dir_name(step)
+        if main:
+            unwrapped = accelerator.unwrap_model(model).policy
+            path = ck.save_checkpoint(
+                run_dir,
+                step,
+                lambda d: save_pretrained(unwrapped, d),
+                training_state,
+                to_dict(cfg),
+                extra_json={ck.DATA_SUMMARY: dict(data.summary)},
+            )
+            ck.prune(run_dir, cfg.keep_checkpoints)
+        accelerator.wait_for_everyone()
+        return path
+
+    t_start = time.monotonic()
+    bar = tqdm(
+        total=cfg.steps,
+        initial=start,
+        desc=f"train {run_dir.name}",
+        unit="step",
+        disable=not (progress and main),
+        dynamic_ncols=True,
+    )
+    it = iter(loader)
+    last: dict[str, float] = {}
+    window_t, window_samples = time.monotonic(), 0
+    ckpt_path = latest
+    model.train()
+    for step in range(start, cfg.steps):
+        sums = {"loss": 0.0, "trajectory_loss": 0.0, "action_loss": 0.0}
+        for micro in range(cfg.grad_accum):
+            batch = _to_device(next(it), accelerator.device)
+            sync = micro == cfg.grad_accum - 1
+            with (
+                accelerator.no_sync(model) if not sync else contextlib.nullcontext(),
+                accelerator.autocast(),
+                _attention_kernels(accelerator.device),
+            ):
+                losses = model(batch)
+            accelerator.backward(losses["loss"] / cfg.grad_accum)
+            for k in sums:
+                if k in losses:
+                    sums[k] += float(losses[k].detach()) / cfg.grad_accum
+        grad_norm = None
+        if cfg.optim.grad_clip_norm > 0:
+            grad_norm = float(accelerator.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip_norm))
+        lr = scheduler.get_last_lr()[0]
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad(set_to_none=True)
+        if not math.isfinite(sums["loss"]):
+            raise FloatingPointError(
+                f"loss is {sums['loss']} at step {step + 1}; last good checkpoint: {ckpt_path}"
+            )
+        window_samples += rows
+        done = step + 1
+        last = {**sums, "lr": lr, **({"grad_norm": grad_norm} if grad_norm is not None else {})}
+        if done % cfg.log_every == 0 or done == cfg.steps:
+            now = time.monotonic()
+            last["samples_per_s"] = window_samples / max(now - window_t, 1e-9)
+            window_t, window_samples = now, 0
+            if cfg.log_with:
+                accelerator.log({f"train/{k}": v for k, v in last.items()}, step=done)
+            if main:
+                with open(run_dir / METRICS, "a") as f:
+                    f.write(json.dumps({"step": done, **last}) + "\n")
+            bar.set_postfix(
+                loss=f"{sums['loss']:.4f}",
+                lr=f"{lr:.2e}",
+                samples_s=f"{last['samples_per_s']:.1f}",
+                refresh=False,
+            )
+        bar.update(1)
+        if done % cfg.save_every == 0 or done == cfg.steps:
+            ckpt_path = save(done)
+            if main:  # a killed segment keeps its time up to its last checkpoint (the resume starts there)
+                info["segments"][-1].update(to_step=done, wall_s=time.monotonic() - t_start)
+                _write_run_info(run_dir, info)
+    bar.close()
+    wall = time.monotonic() - t_start
+    if cfg.log_with:
+        accelerator.end_training()
+    if main:
+        info["segments"][-1].update(to_step=cfg.steps, wall_s=wall)
+        info.update(
+            status="finished",
+            step=cfg.steps,
+            wall_s=sum(s["wall_s"] or 0.0 for s in info["segments"]),
+            last_losses=last,
+            checkpoint=str(ckpt_path),
+            finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+        )
+        _write_run_info(run_dir, info)
+    return TrainResult(run_dir, ckpt_path, cfg.steps, start, wall, last)
