@@ -11,7 +11,13 @@ from tokenizers import Tokenizer, models, pre_tokenizers
 
 from traj2action.config import override
 from traj2action.model import MODEL_PRESETS, build_policy, load_pretrained, save_pretrained, unit_stats
-from traj2action.model.tokenizer import ByteTokenizer, PaliGemmaTokenizer, build_tokenizer, tokenize
+from traj2action.model.tokenizer import (
+    ByteTokenizer,
+    PaliGemmaTokenizer,
+    WordTokenizer,
+    build_tokenizer,
+    tokenize,
+)
 
 WORDS = ["<pad>", "<eos>", "<bos>", "<unk>", "pick", "up", "the", "water", "bottle", "\n"]
 
@@ -52,9 +58,35 @@ def test_paligemma_tokenizer_from_a_local_directory(paligemma_dir):
         build_tokenizer("sentencepiece", None)
 
 
-@pytest.mark.parametrize("kind", ["bytes", "paligemma"])
+def test_word_tokenizer_gives_each_word_one_stable_id():
+    tok = WordTokenizer(1024)
+    ids = tok.encode("Pick up the tomato and put it in the yellow_tray!")
+    assert ids[0] == 1 and ids[-1] == 2 and len(ids) == 13  # BOS, eleven words, newline
+    assert ids == tok.encode("pick up the tomato and put it in the yellow tray")  # case, _ and ! ignored
+    assert ids[1:-1] == [tok.word_id(w) for w in "pick up the tomato and put it in the yellow tray".split()]
+    assert tok.word_id("yellow") == 326 and tok.word_id("blue") == 345  # golden: same on every machine
+    assert all(3 <= i < 1024 for i in ids[1:-1])
+    assert tok.collisions(["a b", "c"]) == {} and WordTokenizer(4).collisions(["a b"]) == {3: ["a", "b"]}
+    with pytest.raises(ValueError, match="vocab_size"):
+        WordTokenizer(3)
+
+
+def test_the_simulated_tasks_words_never_share_an_id():
+    """Every word of every simulated prompt (both splits) has its own id in the small presets' vocabulary."""
+    from traj2action.sim import eval_configs
+    from traj2action.sim.tasks import get_task
+
+    texts = {get_task(t).text(c) for t in ("pwb", "ptt", "srp", "spc") for c in eval_configs(t)}
+    assert len(texts) == 5
+    assert WordTokenizer(1024).collisions(sorted(texts)) == {}
+
+
+@pytest.mark.parametrize("kind", ["bytes", "words", "paligemma"])
 def test_the_tokenizer_travels_inside_the_checkpoint(kind, paligemma_dir, tmp_path):
-    extra = [f"tokenizer={kind}", f"tokenizer_path={paligemma_dir}"] if kind == "paligemma" else []
+    extra = {
+        "paligemma": [f"tokenizer={kind}", f"tokenizer_path={paligemma_dir}"],
+        "words": ["tokenizer=words", "vocab_size=512"],
+    }.get(kind, [])
     cfg = override(MODEL_PRESETS["tiny"], extra)
     policy = build_policy(cfg, unit_stats(cfg))
     want = tokenize(policy.tokenizer, ["pick up the water bottle"], cfg.max_token_len)[0]

@@ -61,8 +61,9 @@ class ModelConfig:
     use_images: bool = True
     environment_state_dim: int = 0  # 0: no environment-state tokens
     environment_state_tokens: int = 4
-    # Language: "paligemma" reads tokenizer.json from tokenizer_path; "bytes" is the built-in UTF-8 tokenizer.
-    tokenizer: Literal["paligemma", "bytes"] = "paligemma"
+    # Language: "paligemma" reads tokenizer.json from tokenizer_path; "words" (hashed words, vocab_size ids)
+    # and "bytes" (UTF-8) are built in, for models trained from scratch (model/tokenizer.py).
+    tokenizer: Literal["paligemma", "words", "bytes"] = "paligemma"
     tokenizer_path: str | None = None
     vocab_size: int = 257152
     max_token_len: int = 48
@@ -142,6 +143,10 @@ class ModelConfig:
             raise ConfigError(
                 "tokenizer=paligemma needs tokenizer_path (a local directory with tokenizer.json)"
             )
+        if self.tokenizer == "bytes" and self.vocab_size != 258:
+            raise ConfigError(f"tokenizer=bytes has 258 ids; vocab_size is {self.vocab_size}")
+        if self.tokenizer == "words" and not 3 < self.vocab_size <= 1 << 20:
+            raise ConfigError(f"tokenizer=words needs 3 < vocab_size <= 2**20, got {self.vocab_size}")
         return self
 
 

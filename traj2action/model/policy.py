@@ -57,7 +57,7 @@ class Traj2ActionPolicy(nn.Module):
     def __init__(self, cfg: ModelConfig, stats: Mapping[str, Mapping[str, list[float]]]):
         super().__init__()
         self.cfg = cfg.validate()
-        self.tokenizer: Tokenizer = build_tokenizer(cfg.tokenizer, cfg.tokenizer_path)
+        self.tokenizer: Tokenizer = build_tokenizer(cfg.tokenizer, cfg.tokenizer_path, cfg.vocab_size)
         if self.tokenizer.vocab_size > cfg.vocab_size:
             raise InputError(f"tokenizer has {self.tokenizer.vocab_size} ids but vocab_size={cfg.vocab_size}")
         self.stats = _check_stats(cfg, stats)

@@ -1,5 +1,6 @@
-"""Language tokenizers: the PaliGemma SentencePiece tokenizer read from a local directory, and a built-in
-UTF-8 byte tokenizer for the small presets (nothing to train or download; saved with the checkpoint).
+"""Language tokenizers: the PaliGemma SentencePiece tokenizer read from a local directory, and two
+built-in ones for the small from-scratch presets (nothing to train or download; saved with the checkpoint):
+hashed words (one token a word, so a colour word is one embedding to ground) and UTF-8 bytes.
 
 Both turn a list of task strings into ``(ids, mask)`` of shape (B, max_len) with the pi0 prompt format:
 BOS, the cleaned task, then a newline; right-padded with id 0 and truncated to ``max_len``.
@@ -7,7 +8,9 @@ BOS, the cleaned task, then a newline; right-padded with id 0 and truncated to `
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
 import shutil
 from pathlib import Path
 from typing import Protocol
@@ -46,6 +49,43 @@ class ByteTokenizer:
         (directory / "tokenizer_config.json").write_text(json.dumps({"type": "bytes"}) + "\n")
 
 
+class WordTokenizer:
+    """Lower-cased words (runs of letters and digits) hashed into ``vocab_size - 3`` buckets: 0 = pad,
+    1 = BOS, 2 = newline. A from-scratch model grounds a word as one embedding; with bytes it must first
+    learn to compose "yellow" from six tokens, which 15 demos per colour did not teach (docs/results.md).
+    The hash (BLAKE2b) is stable across machines and Python runs; ``collisions`` lists words sharing an id."""
+
+    BOS_ID = 1
+    NEWLINE_ID = 2
+    SPECIAL = 3
+
+    def __init__(self, vocab_size: int):
+        if vocab_size <= self.SPECIAL:
+            raise ValueError(f"tokenizer=words needs vocab_size > {self.SPECIAL}, got {vocab_size}")
+        self.vocab_size = vocab_size
+
+    def word_id(self, word: str) -> int:
+        digest = hashlib.blake2b(word.encode("utf-8"), digest_size=8).digest()
+        return self.SPECIAL + int.from_bytes(digest, "little") % (self.vocab_size - self.SPECIAL)
+
+    def encode(self, text: str) -> list[int]:
+        words = re.findall(r"[^\W_]+", clean_task(text).lower())
+        return [self.BOS_ID, *(self.word_id(w) for w in words), self.NEWLINE_ID]
+
+    def collisions(self, texts: list[str]) -> dict[int, list[str]]:
+        """Ids shared by more than one distinct word of ``texts``."""
+        by_id: dict[int, set[str]] = {}
+        for text in texts:
+            for w in re.findall(r"[^\W_]+", clean_task(text).lower()):
+                by_id.setdefault(self.word_id(w), set()).add(w)
+        return {i: sorted(ws) for i, ws in by_id.items() if len(ws) > 1}
+
+    def save(self, directory: Path) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        config = {"type": "words", "vocab_size": self.vocab_size}
+        (directory / "tokenizer_config.json").write_text(json.dumps(config) + "\n")
+
+
 class PaliGemmaTokenizer:
     """The Gemma SentencePiece vocabulary from ``<dir>/tokenizer.json`` (as shipped with PaliGemma)."""
 
@@ -78,14 +118,18 @@ class PaliGemmaTokenizer:
                 shutil.copy2(f, directory / f.name)
 
 
-def build_tokenizer(kind: str, path: str | None) -> Tokenizer:
+def build_tokenizer(kind: str, path: str | None, vocab_size: int | None = None) -> Tokenizer:
     if kind == "bytes":
         return ByteTokenizer()
+    if kind == "words":
+        if vocab_size is None:
+            raise ValueError("tokenizer=words needs vocab_size")
+        return WordTokenizer(vocab_size)
     if kind == "paligemma":
         if path is None:
             raise ValueError("tokenizer=paligemma needs tokenizer_path=<directory with tokenizer.json>")
         return PaliGemmaTokenizer(path)
-    raise ValueError(f"unknown tokenizer {kind!r}; known: bytes, paligemma")
+    raise ValueError(f"unknown tokenizer {kind!r}; known: words, bytes, paligemma")
 
 
 def tokenize(tok: Tokenizer, texts: list[str], max_len: int) -> tuple[Tensor, Tensor]:
