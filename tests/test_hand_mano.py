@@ -134,3 +134,17 @@ def test_bad_files(tmp_path, model):
     (tmp_path / "evil.pkl").write_bytes(pickle.dumps({"x": print}))
     with pytest.raises(ManoFileError, match="refusing"):
         load_mano(tmp_path / "evil.pkl")
+
+
+def test_a_pickle_that_would_write_a_file_is_refused_before_anything_runs(tmp_path):
+    """numpy holds callables that act on the file system; only exact (module, name) pairs load."""
+    victim = tmp_path / "written_by_pickle.npy"
+
+    class Evil:
+        def __reduce__(self):
+            return np.lib.format.open_memmap, (str(victim), "w+", "<f4", (1,))
+
+    (tmp_path / "MANO_RIGHT.pkl").write_bytes(pickle.dumps({"weights": Evil()}, protocol=2))
+    with pytest.raises(ManoFileError, match=r"refusing to load numpy\.lib\._?format.*open_memmap"):
+        load_mano(tmp_path / "MANO_RIGHT.pkl")
+    assert not victim.exists()

@@ -65,11 +65,26 @@ class _ChumpyShim:
         return self.r if dtype is None else self.r.astype(dtype)
 
 
-_ALLOWED_BUILTINS = {"set", "frozenset", "dict", "list", "tuple", "object", "slice", "complex"}
+# Exactly the (module, name) pairs a MANO release pickle (Python 2, numpy, scipy.sparse, chumpy) and its
+# numpy-2 re-saves need, after the renames below. Whole modules were allowed before, and numpy and scipy
+# hold callables that run code (e.g. ``numpy.testing`` helpers calling ``exec``): a crafted file could
+# write files before the loader noticed anything (tests/test_hand_mano.py keeps such a pickle out).
+_ALLOWED = {
+    ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "scalar"),
+    ("numpy._core.numeric", "_frombuffer"),
+    ("numpy", "ndarray"),
+    ("numpy", "dtype"),
+    ("scipy.sparse", "csc_matrix"),
+    ("scipy.sparse", "csr_matrix"),
+    ("copyreg", "_reconstructor"),
+    ("_codecs", "encode"),
+    *(("builtins", n) for n in ("set", "frozenset", "dict", "list", "tuple", "object", "slice", "complex")),
+}
 
 
 class _ManoUnpickler(pickle.Unpickler):
-    """Resolves only numpy, scipy.sparse, copyreg and plain builtins; chumpy classes become the shim."""
+    """Resolves only the pairs of ``_ALLOWED``; chumpy classes become the shim."""
 
     def find_class(self, module: str, name: str) -> Any:
         if module == "chumpy" or module.startswith("chumpy."):
@@ -80,10 +95,7 @@ class _ManoUnpickler(pickle.Unpickler):
             module = "numpy._core" + module[len("numpy.core") :]
         if module.startswith("scipy.sparse.") and name.endswith("_matrix"):
             module = "scipy.sparse"  # the release names scipy.sparse.csc, which SciPy 2 removes
-        root = module.split(".")[0]
-        if root in ("numpy", "scipy", "copyreg", "_codecs") or (
-            module == "builtins" and name in _ALLOWED_BUILTINS
-        ):
+        if (module, name) in _ALLOWED:
             return super().find_class(module, name)
         raise pickle.UnpicklingError(f"refusing to load {module}.{name} from a MANO pickle")
 
