@@ -412,3 +412,76 @@ def test_reads_lerobot_image_features(tmp_path):
     ds = Dataset(root)
     got = ds.frames("observation.images.wrist", 1)
     np.testing.assert_array_equal(got, np.stack(imgs[6:]))
+
+
+# ---------------------------------------------------------------------------------------------- hostile
+@pytest.mark.parametrize("field", ["data_path", "video_path"])
+@pytest.mark.parametrize("template", ["../victim.txt", "/tmp/victim-{chunk_index}.txt", "data/{0.__class__}"])
+def test_path_templates_outside_the_dataset_are_refused_for_reading_and_appending(good, field, template):
+    """meta/info.json's templates never lead outside the dataset root: a writer appending to a dataset
+    whose data_path was ``../victim.txt`` overwrote that file."""
+    victim = good.parent / "victim.txt"
+    victim.write_text("precious")
+    info = json.loads((good / "meta/info.json").read_text())
+    (good / "meta/info.json").write_text(json.dumps({**info, field: template}))
+    with pytest.raises(DatasetError, match=rf"info\.json: field '{field}'"):
+        ds = Dataset(good)
+        ds.column(C.ACTION) if field == "data_path" else ds.frames(C.IMAGE_LEFT, 0)
+    with pytest.raises(DatasetError, match=rf"field '{field}'"):
+        w = DatasetWriter.open(good)
+        for i in range(4):
+            w.add_frame(_robot_frame(i))
+        w.save_episode("pick")
+    assert victim.read_text() == "precious"
+
+
+def _robot_frame(i, size=32):
+    from traj2action.data.synthetic import synthetic_episode, synthetic_image
+
+    ep = synthetic_episode(np.random.default_rng(0), 8)
+    frame = {k: v[i] for k, v in ep.items()}
+    for j, cam in enumerate(C.CAMERAS):
+        frame[f"{C.IMAGE_PREFIX}{cam}"] = synthetic_image(ep[C.TRAJECTORY_STATE][i], size, 60 * j)
+    return frame
+
+
+def test_duplicated_rows_of_an_episode_are_refused(good):
+    p = good / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(p)
+    pq.write_table(pa.concat_tables([t, t.slice(0, 12)]), p)  # episode 0's rows twice
+    with pytest.raises(DatasetError, match=r"episode 0 has 24 rows, metadata says 12 \(duplicated"):
+        Dataset(good).episode(0)
+
+
+def test_frame_indices_must_count_from_zero(good):
+    p = good / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(p)
+    fi = np.asarray(t.column("frame_index").to_numpy()).copy()
+    fi[1] = 0  # 0, 0, 2, 3, ...
+    t = t.set_column(t.column_names.index("frame_index"), "frame_index", pa.array(fi))
+    pq.write_table(t, p)
+    with pytest.raises(DatasetError, match=r"field 'frame_index': episode 0's frame indices are not 0\.\.11"):
+        Dataset(good).episode(0)
+
+
+def test_a_declared_dtype_that_would_zero_the_values_is_refused(good):
+    info = json.loads((good / "meta/info.json").read_text())
+    info["features"][C.STATE]["dtype"] = "int64"
+    (good / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=rf"field '{C.STATE}': stored as float32, but .* declares 'int64'"):
+        Dataset(good).episode(0)
+    info["features"][C.STATE]["dtype"] = "float128x"
+    (good / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=r"unknown dtype 'float128x'"):
+        Dataset(good).episode(0)
+
+
+def test_absurd_physical_values_are_refused(good):
+    p = good / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(p)
+    act = np.stack(t.column(C.ACTION).to_pylist()).astype(np.float32)
+    act[5, 0] = 1e30
+    t = t.set_column(t.column_names.index(C.ACTION), C.ACTION, numpy_to_arrow(act, "float32", [7]))
+    pq.write_table(t, p)
+    with pytest.raises(DatasetError, match=r"field 'action': \|value\| > 10000 at row 5 \(episode 0\)"):
+        Dataset(good).column(C.ACTION)

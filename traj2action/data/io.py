@@ -147,11 +147,17 @@ def arrow_to_numpy(
             path, key, f"expected shape {tuple(shape)} per frame, got {got:g} values at nesting depth {depth}"
         )
     try:
-        arr = values.to_numpy(zero_copy_only=False)
+        arr = np.asarray(values.to_numpy(zero_copy_only=False))
     except (pa.ArrowInvalid, pa.ArrowTypeError) as e:
         raise DatasetError(path, key, f"cannot convert to numpy: {e}") from e
-    return (
-        np.asarray(arr)
-        .astype(np.dtype(dtype) if dtype != "bool" else np.bool_, copy=False)
-        .reshape((n, *shape))
-    )
+    try:
+        want = np.dtype(dtype) if dtype != "bool" else np.dtype(np.bool_)
+    except TypeError:
+        raise DatasetError(path, key, f"unknown dtype {dtype!r} in meta/info.json") from None
+    # A cast that loses the values is refused: floats read as a declared int (or bool) become zeros.
+    allowed = {"f": "fiub", "i": "iub", "u": "iub", "b": "b"}.get(want.kind, want.kind)
+    if arr.dtype.kind not in allowed:
+        raise DatasetError(
+            path, key, f"stored as {arr.dtype}, but meta/info.json declares {dtype!r}: refusing a lossy cast"
+        )
+    return arr.astype(want, copy=False).reshape((n, *shape))

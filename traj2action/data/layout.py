@@ -5,6 +5,8 @@ The names and defaults follow ``lerobot.datasets.utils`` of the v3.0 codebase.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 CODEBASE_VERSION = "v3.0"
 DEFAULT_CHUNK_SIZE = 1000  # files per chunk folder
 DEFAULT_DATA_FILE_SIZE_IN_MB = 100
@@ -44,3 +46,23 @@ EP_RESET_TIME = "reset_time_s"  # meta/episodes column
 def chunk_file(index: int, chunks_size: int) -> tuple[int, int]:
     """Sequential file number -> (chunk_index, file_index)."""
     return index // chunks_size, index % chunks_size
+
+
+def file_in(root: Path, template: str, field: str, **fields: object) -> Path:
+    """``root / template.format(**fields)``, refused unless it lies inside ``root``: the templates come from
+    ``meta/info.json`` (``data_path``, ``video_path``), which a hostile or damaged dataset may point at
+    ``../`` or an absolute path, and the writer would then overwrite files outside the dataset."""
+    from .errors import DatasetError
+
+    info = Path(root) / INFO_PATH
+    if not isinstance(template, str):
+        raise DatasetError(info, field, f"must be a path template string, got {type(template).__name__}")
+    try:
+        rel = template.format(**fields)
+    except (KeyError, IndexError, ValueError, AttributeError) as err:
+        raise DatasetError(info, field, f"bad path template {template!r}: {err!r}") from None
+    base = Path(root).resolve()
+    path = (base / rel).resolve()
+    if not path.is_relative_to(base):
+        raise DatasetError(info, field, f"path template {template!r} leads outside the dataset ({path})")
+    return path

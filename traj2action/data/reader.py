@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from traj2action import constants as C
+
 from . import layout as L
 from .errors import DatasetError
 from .features import camera_keys, data_keys, infer_embodiment, normalise_features
@@ -55,6 +57,12 @@ class FrameCache:
     def clear(self) -> None:
         self._items.clear()
         self.bytes = 0
+
+
+# The features the model reads are metres, radians, gripper widths and commands: a value beyond this is a
+# damaged or foreign file (a 1e30 action trained silently before), never a real measurement.
+PHYSICAL = (C.STATE, C.ACTION, C.TRAJECTORY_STATE, C.ENVIRONMENT_STATE)
+MAX_PHYSICAL = 1e4
 
 
 class Dataset:
@@ -295,13 +303,21 @@ class Dataset:
         files: dict[Path, list[dict]] = {}
         for r in self._episode_rows:
             if self.version == "v3.0":
-                p = self.root / self.info.get("data_path", L.DATA_PATH).format(
-                    chunk_index=int(r["data/chunk_index"]), file_index=int(r["data/file_index"])
+                p = L.file_in(
+                    self.root,
+                    self.info.get("data_path", L.DATA_PATH),
+                    "data_path",
+                    chunk_index=int(r["data/chunk_index"]),
+                    file_index=int(r["data/file_index"]),
                 )
             else:
                 ep = int(r["episode_index"])
-                p = self.root / self.info.get("data_path", L.LEGACY_DATA_PATH).format(
-                    episode_chunk=ep // self.chunks_size, episode_index=ep
+                p = L.file_in(
+                    self.root,
+                    self.info.get("data_path", L.LEGACY_DATA_PATH),
+                    "data_path",
+                    episode_chunk=ep // self.chunks_size,
+                    episode_index=ep,
                 )
             files.setdefault(p, []).append(r)
         return list(files.items())
@@ -326,13 +342,22 @@ class Dataset:
             for r in eps:
                 e = int(r["episode_index"])
                 sel = np.flatnonzero(ep_col == e)
-                if len(sel) < int(r["length"]):
+                if len(sel) != int(r["length"]):
+                    what = (
+                        "truncated data file?"
+                        if len(sel) < int(r["length"])
+                        else "duplicated or foreign rows?"
+                    )
                     raise DatasetError(
                         path,
                         "episode_index",
-                        f"episode {e} has {len(sel)} rows, metadata says {r['length']} (truncated data file?)",
+                        f"episode {e} has {len(sel)} rows, metadata says {r['length']} ({what})",
                     )
-                sel = sel[np.argsort(fi_col[sel], kind="stable")][: int(r["length"])]
+                sel = sel[np.argsort(fi_col[sel], kind="stable")]
+                if not np.array_equal(fi_col[sel], np.arange(len(sel))):
+                    raise DatasetError(
+                        path, "frame_index", f"episode {e}'s frame indices are not 0..{len(sel) - 1}"
+                    )
                 bounds[e] = (pos, pos + len(sel))
                 pos += len(sel)
                 rows.append(sel)
@@ -346,6 +371,15 @@ class Dataset:
                     bad = np.flatnonzero(~np.isfinite(arr.reshape(len(arr), -1)).all(1))[0]
                     row = int(take_np[bad])
                     raise DatasetError(path, k, f"NaN or inf at row {row} (episode {int(ep_col[row])})")
+                if k in PHYSICAL and len(arr) and np.abs(arr).max() > MAX_PHYSICAL:
+                    bad = np.flatnonzero((np.abs(arr.reshape(len(arr), -1)) > MAX_PHYSICAL).any(1))[0]
+                    row = int(take_np[bad])
+                    raise DatasetError(
+                        path,
+                        k,
+                        f"|value| > {MAX_PHYSICAL:g} at row {row} (episode {int(ep_col[row])}): not metres or "
+                        "radians; a damaged or foreign file",
+                    )
                 parts[k].append(arr)
         cols = {}
         for k in keys:
@@ -384,13 +418,21 @@ class Dataset:
     def video_path(self, key: str, k: int) -> Path:
         r = self._row(k)
         if self.version == "v3.0":
-            return self.root / (self.info.get("video_path") or L.VIDEO_PATH).format(
+            return L.file_in(
+                self.root,
+                self.info.get("video_path") or L.VIDEO_PATH,
+                "video_path",
                 video_key=key,
                 chunk_index=int(r[f"videos/{key}/chunk_index"]),
                 file_index=int(r[f"videos/{key}/file_index"]),
             )
-        return self.root / (self.info.get("video_path") or L.LEGACY_VIDEO_PATH).format(
-            episode_chunk=k // self.chunks_size, video_key=key, episode_index=k
+        return L.file_in(
+            self.root,
+            self.info.get("video_path") or L.LEGACY_VIDEO_PATH,
+            "video_path",
+            episode_chunk=k // self.chunks_size,
+            video_key=key,
+            episode_index=k,
         )
 
     def episode_frames(self, key: str, k: int) -> np.ndarray:

@@ -322,12 +322,14 @@ class DatasetWriter:
         )
         last = self._last_file("data")
         chunk, file = last or (0, 0)
-        path = self.root / self.info["data_path"].format(chunk_index=chunk, file_index=file)
+        path = L.file_in(self.root, self.info["data_path"], "data_path", chunk_index=chunk, file_index=file)
         table = new
         if last is not None:
             if _mb(path) >= float(self.info["data_files_size_in_mb"]):
                 chunk, file = self._next(chunk, file)
-                path = self.root / self.info["data_path"].format(chunk_index=chunk, file_index=file)
+                path = L.file_in(
+                    self.root, self.info["data_path"], "data_path", chunk_index=chunk, file_index=file
+                )
             else:
                 in_file = [
                     e for e in self.episodes if (e["data/chunk_index"], e["data/file_index"]) == (chunk, file)
@@ -346,7 +348,7 @@ class DatasetWriter:
         chunk, file = last or (0, 0)
         keep_until = None
         fmt = self.info["video_path"] or L.VIDEO_PATH
-        path = self.root / fmt.format(video_key=key, chunk_index=chunk, file_index=file)
+        path = L.file_in(self.root, fmt, "video_path", video_key=key, chunk_index=chunk, file_index=file)
         if last is not None:
             h, w, _ = self.features[key]["shape"]
             if (
@@ -354,7 +356,9 @@ class DatasetWriter:
                 or (path.exists() and not can_append(path, h, w))  # e.g. another codec (LeRobot's files)
             ):
                 chunk, file = self._next(chunk, file)
-                path = self.root / fmt.format(video_key=key, chunk_index=chunk, file_index=file)
+                path = L.file_in(
+                    self.root, fmt, "video_path", video_key=key, chunk_index=chunk, file_index=file
+                )
             else:
                 keep_until = float(self.episodes[-1][f"videos/{key}/to_timestamp"])
         t0, t1 = append_episode(path, frames, self.fps, keep_until)
