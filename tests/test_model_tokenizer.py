@@ -63,7 +63,10 @@ def test_word_tokenizer_gives_each_word_one_stable_id():
     ids = tok.encode("Pick up the tomato and put it in the yellow_tray!")
     assert ids[0] == 1 and ids[-1] == 2 and len(ids) == 13  # BOS, eleven words, newline
     assert ids == tok.encode("pick up the tomato and put it in the yellow tray")  # case, _ and ! ignored
-    assert ids[1:-1] == [tok.word_id(w) for w in "pick up the tomato and put it in the yellow tray".split()]
+    assert ids[1:-1] == [
+        tok.word_id(w)
+        for w in ["pick", "up", "the", "tomato", "and", "put", "it", "in", "the", "yellow", "tray"]
+    ]
     assert tok.word_id("yellow") == 326 and tok.word_id("blue") == 345  # golden: same on every machine
     assert all(3 <= i < 1024 for i in ids[1:-1])
     assert tok.collisions(["a b", "c"]) == {} and WordTokenizer(4).collisions(["a b"]) == {3: ["a", "b"]}
