@@ -49,3 +49,31 @@ def test_registry_unknown_name_lists_known():
         reg["big"]
     with pytest.raises(ConfigError, match="twice"):
         reg.register("small", Outer())
+
+
+def test_non_finite_numbers_and_wrong_tuple_lengths_are_refused_at_parse_time():
+    for value in ("nan", "inf", "-Infinity"):
+        with pytest.raises(ConfigError, match=rf"lr: '{value}' is not a finite number"):
+            override(Outer(), [f"lr={value}"])
+
+
+def test_train_and_model_configs_refuse_out_of_range_values():
+    from traj2action.train.config import TRAIN_PRESETS
+
+    tiny = TRAIN_PRESETS["tiny"]
+    with pytest.raises(ConfigError, match="not a finite number"):
+        override(tiny, ["schedule.min_lr=nan"])
+    with pytest.raises(ConfigError, match=r"optim\.betas\[?\]?: expected 2 values, got 3"):
+        override(tiny, ["optim.betas=0.9,0.95,0.99"])
+    bad = {
+        "optim.betas=0.9,1.5": "optim.betas must be two numbers in",
+        "optim.eps=0": "optim.eps > 0",
+        "schedule.decay_steps=0": "decay_steps >= 1",
+        "model.vlm.depth=0": r"vlm\.depth must be >= 1",
+        "model.vision.patch_size=0": r"vision\.patch_size must be >= 1",
+        "model.chunk=0": "chunk must be >= 1",
+        "model.environment_state_dim=-1": "environment_state_dim must be >= 0",
+    }
+    for assignment, message in bad.items():
+        with pytest.raises(ConfigError, match=message):
+            override(tiny, [assignment]).validate()

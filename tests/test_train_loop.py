@@ -228,3 +228,26 @@ def test_compiled_loss_does_not_recompile_for_each_arrangement_of_prompts(monkey
     batch[C.STATE] = torch.full_like(batch[C.STATE], float("nan"))  # checked before the graph, by name
     with pytest.raises(InputError, match=r"observation\.state.*NaN"):
         loss(batch)
+
+
+def test_nan_weights_are_never_saved_and_the_run_is_not_reported_finished(tmp_path, monkeypatch):
+    """A step that leaves NaN weights behind a finite loss (the loss is computed before the update) stops
+    the run before its checkpoint; run.json says failed, and the last good checkpoint stays the latest."""
+    real_step = torch.optim.AdamW.step
+
+    def poisoning_step(self, *a, **k):
+        out = real_step(self, *a, **k)
+        if self.state[self.param_groups[0]["params"][0]]["step"] == 3:
+            with torch.no_grad():
+                self.param_groups[0]["params"][0].fill_(float("nan"))
+        return out
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", poisoning_step)
+    run = tmp_path / "nan"
+    with pytest.raises(
+        FloatingPointError, match=r"not finite at step 3.*Last good checkpoint: .*step_000002"
+    ):
+        train(_cfg(), run, _data(), progress=False)
+    info = json.loads((run / "run.json").read_text())
+    assert info["status"] == "failed" and "FloatingPointError" in info["error"]
+    assert ck.latest_checkpoint(run).name == ck.step_dir_name(2)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from collections.abc import Iterable
@@ -56,6 +57,8 @@ def _coerce(tp: Any, raw: Any, path: str) -> Any:
             text = raw.strip()
             items = json.loads(text) if text.startswith("[") else [s for s in text.split(",") if s != ""]
         elem = args[0] if args else str
+        if origin is tuple and len(args) > 1 and args[-1] is not Ellipsis and len(items) != len(args):
+            raise ConfigError(f"{path}: expected {len(args)} values, got {len(items)} ({raw!r})")
         out = [_coerce(elem, v, f"{path}[]") for v in items]
         return tuple(out) if origin is tuple else out
     if origin is dict or tp is dict:
@@ -75,9 +78,12 @@ def _coerce(tp: Any, raw: Any, path: str) -> Any:
         raise ConfigError(f"{path}: {raw!r} is not a boolean")
     if tp in (int, float, str):
         try:
-            return tp(raw)
+            value = tp(raw)
         except (TypeError, ValueError) as e:
             raise ConfigError(f"{path}: {raw!r} is not a valid {tp.__name__}") from e
+        if tp is float and not math.isfinite(value):  # a NaN passes every range check after it
+            raise ConfigError(f"{path}: {raw!r} is not a finite number")
+        return value
     return raw
 
 

@@ -113,6 +113,21 @@ class ModelConfig:
         """Fail early, naming the field, on shapes the network cannot be built with."""
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant {self.variant!r} is not one of {VARIANTS}")
+        sizes = [
+            *(f"{stack}.{f}" for stack in ("vlm", "expert") for f in ("width", "depth", "mlp_dim", "num_heads")),
+            *(f"{stack}.{f}" for stack in ("vlm", "expert") for f in ("num_kv_heads", "head_dim")),
+            *(f"vision.{f}" for f in ("image_size", "patch_size", "width", "depth", "mlp_dim", "num_heads")),
+            "vocab_size", "max_token_len", "chunk", "num_steps", "environment_state_tokens",
+            "state_dim", "action_dim", "trajectory_dim",
+        ]  # fmt: skip
+        for name in sizes:
+            value = self
+            for part in name.split("."):
+                value = getattr(value, part)
+            if value < 1:
+                raise ConfigError(f"{name} must be >= 1, got {value}")
+        if self.environment_state_dim < 0:
+            raise ConfigError(f"environment_state_dim must be >= 0, got {self.environment_state_dim}")
         for name in ("num_heads", "num_kv_heads", "head_dim"):
             if getattr(self.vlm, name) != getattr(self.expert, name):
                 raise ConfigError(f"vlm.{name} and expert.{name} must match (one attention over all blocks)")

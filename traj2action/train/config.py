@@ -90,6 +90,13 @@ class TrainConfig:
             )
         if self.optim.lr <= 0 or self.schedule.min_lr < 0 or self.schedule.min_lr > self.optim.lr:
             raise ConfigError("need optim.lr > 0 and 0 <= schedule.min_lr <= optim.lr")
+        o, sc = self.optim, self.schedule
+        if len(o.betas) != 2 or not all(0.0 <= b < 1.0 for b in o.betas):
+            raise ConfigError(f"optim.betas must be two numbers in [0, 1), got {o.betas}")
+        if o.eps <= 0 or o.weight_decay < 0 or o.grad_clip_norm < 0:
+            raise ConfigError("need optim.eps > 0, optim.weight_decay >= 0 and optim.grad_clip_norm >= 0")
+        if sc.warmup_steps < 0 or sc.decay_steps < 1:
+            raise ConfigError("need schedule.warmup_steps >= 0 and schedule.decay_steps >= 1")
         if self.data.mixing not in ("beside", "ratio"):
             raise ConfigError(f"data.mixing must be 'beside' or 'ratio', got {self.data.mixing!r}")
         if self.data.human_ratio is not None and not 0.0 <= self.data.human_ratio <= 1.0:

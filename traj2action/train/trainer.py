@@ -246,6 +246,7 @@ def train(
             device=str(accelerator.device),
             mixed_precision=cfg.mixed_precision,
         )
+        info.pop("error", None)  # a resumed segment: the last one's failure is in its log, not here
         info.setdefault("segments", []).append({"from_step": start, "to_step": None, "wall_s": None})
         _write_run_info(run_dir, info)
 
@@ -262,6 +263,12 @@ def train(
         path = run_dir / ck.CHECKPOINTS / ck.step_dir_name(step)
         if main:
             unwrapped = accelerator.unwrap_model(model).policy
+            bad = [n for n, p in unwrapped.named_parameters() if not torch.isfinite(p).all()]
+            if bad:  # never a checkpoint, nor a "finished" run, with NaN weights
+                raise FloatingPointError(
+                    f"{len(bad)} parameters are not finite at step {step} (first: {bad[0]}); not saved. "
+                    f"Last good checkpoint: {ck.latest_checkpoint(run_dir)}"
+                )
             path = ck.save_checkpoint(
                 run_dir,
                 step,
@@ -288,56 +295,65 @@ def train(
     window_t, window_samples = time.monotonic(), 0
     ckpt_path = latest
     model.train()
-    for step in range(start, cfg.steps):
-        sums = {"loss": 0.0, "trajectory_loss": 0.0, "action_loss": 0.0}
-        for micro in range(cfg.grad_accum):
-            batch = _to_device(next(it), accelerator.device)
-            sync = micro == cfg.grad_accum - 1
-            with (
-                accelerator.no_sync(model) if not sync else contextlib.nullcontext(),
-                accelerator.autocast(),
-                _attention_kernels(accelerator.device),
-            ):
-                losses = model(batch)
-            accelerator.backward(losses["loss"] / cfg.grad_accum)
-            for k in sums:
-                if k in losses:
-                    sums[k] += float(losses[k].detach()) / cfg.grad_accum
-        grad_norm = None
-        if cfg.optim.grad_clip_norm > 0:
-            grad_norm = float(accelerator.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip_norm))
-        lr = scheduler.get_last_lr()[0]
-        optimizer.step()
-        scheduler.step()
-        optimizer.zero_grad(set_to_none=True)
-        if not math.isfinite(sums["loss"]):
-            raise FloatingPointError(
-                f"loss is {sums['loss']} at step {step + 1}; last good checkpoint: {ckpt_path}"
-            )
-        window_samples += rows
-        done = step + 1
-        last = {**sums, "lr": lr, **({"grad_norm": grad_norm} if grad_norm is not None else {})}
-        if done % cfg.log_every == 0 or done == cfg.steps:
-            now = time.monotonic()
-            last["samples_per_s"] = window_samples / max(now - window_t, 1e-9)
-            window_t, window_samples = now, 0
-            if cfg.log_with:
-                accelerator.log({f"train/{k}": v for k, v in last.items()}, step=done)
-            if main:
-                with open(run_dir / METRICS, "a") as f:
-                    f.write(json.dumps({"step": done, **last}) + "\n")
-            bar.set_postfix(
-                loss=f"{sums['loss']:.4f}",
-                lr=f"{lr:.2e}",
-                samples_s=f"{last['samples_per_s']:.1f}",
-                refresh=False,
-            )
-        bar.update(1)
-        if done % cfg.save_every == 0 or done == cfg.steps:
-            ckpt_path = save(done)
-            if main:  # a killed segment keeps its time up to its last checkpoint (the resume starts there)
-                info["segments"][-1].update(to_step=done, wall_s=time.monotonic() - t_start)
-                _write_run_info(run_dir, info)
+    try:
+        for step in range(start, cfg.steps):
+            sums = {"loss": 0.0, "trajectory_loss": 0.0, "action_loss": 0.0}
+            for micro in range(cfg.grad_accum):
+                batch = _to_device(next(it), accelerator.device)
+                sync = micro == cfg.grad_accum - 1
+                with (
+                    accelerator.no_sync(model) if not sync else contextlib.nullcontext(),
+                    accelerator.autocast(),
+                    _attention_kernels(accelerator.device),
+                ):
+                    losses = model(batch)
+                accelerator.backward(losses["loss"] / cfg.grad_accum)
+                for k in sums:
+                    if k in losses:
+                        sums[k] += float(losses[k].detach()) / cfg.grad_accum
+            grad_norm = None
+            if cfg.optim.grad_clip_norm > 0:
+                grad_norm = float(accelerator.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip_norm))
+            lr = scheduler.get_last_lr()[0]
+            optimizer.step()
+            scheduler.step()
+            optimizer.zero_grad(set_to_none=True)
+            if not math.isfinite(sums["loss"]):
+                raise FloatingPointError(
+                    f"loss is {sums['loss']} at step {step + 1}; last good checkpoint: {ckpt_path}"
+                )
+            window_samples += rows
+            done = step + 1
+            last = {**sums, "lr": lr, **({"grad_norm": grad_norm} if grad_norm is not None else {})}
+            if done % cfg.log_every == 0 or done == cfg.steps:
+                now = time.monotonic()
+                last["samples_per_s"] = window_samples / max(now - window_t, 1e-9)
+                window_t, window_samples = now, 0
+                if cfg.log_with:
+                    accelerator.log({f"train/{k}": v for k, v in last.items()}, step=done)
+                if main:
+                    with open(run_dir / METRICS, "a") as f:
+                        f.write(json.dumps({"step": done, **last}) + "\n")
+                bar.set_postfix(
+                    loss=f"{sums['loss']:.4f}",
+                    lr=f"{lr:.2e}",
+                    samples_s=f"{last['samples_per_s']:.1f}",
+                    refresh=False,
+                )
+            bar.update(1)
+            if done % cfg.save_every == 0 or done == cfg.steps:
+                ckpt_path = save(done)
+                if (
+                    main
+                ):  # a killed segment keeps its time up to its last checkpoint (the resume starts there)
+                    info["segments"][-1].update(to_step=done, wall_s=time.monotonic() - t_start)
+                    _write_run_info(run_dir, info)
+    except BaseException as err:  # run.json tells the truth: not "running" once nothing runs
+        if main:
+            failed = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
+            info.update(status=failed, error=f"{type(err).__name__}: {err}")
+            _write_run_info(run_dir, info)
+        raise
     bar.close()
     wall = time.monotonic() - t_start
     if cfg.log_with:
