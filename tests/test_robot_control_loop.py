@@ -87,11 +87,25 @@ def test_safety_clips_and_nan_stops():
 
 @pytest.mark.parametrize(
     "out, words",
-    [({"nope": 1}, "'action' key"), ({"action": np.zeros((4, 6))}, "(H, 7)"), ("text", "'action' key")],
+    [
+        ({"nope": 1}, "'action' key"),
+        ({"action": np.zeros((4, 6))}, "(H, 7)"),
+        ("text", "'action' key"),
+        ({"action": [["a"] * 7]}, "'action' is not a numeric array"),
+        ({"action": [[0.0] * 7, [0.0] * 3]}, "'action' is not a numeric array"),  # ragged
+        ({"action": np.zeros((4, 7)), "trajectory": [[0.0], [0.0, 1.0]]}, "'trajectory' is not a numeric"),
+        ({"action": np.zeros((4, 7)), "trajectory": np.zeros((4, 2))}, "trajectory chunk must be (H, 3)"),
+    ],
 )
 def test_malformed_policy_output_is_a_policy_error(out, words):
     rec = L.run_episode(KinematicRobot(), lambda obs: out, realtime=False)
     assert rec.stop_reason == L.POLICY_ERROR and words in rec.error
+
+
+@pytest.mark.parametrize("gripper", [50.0, -1e6])
+def test_an_out_of_range_gripper_command_is_unsafe_not_clipped_by_the_hysteresis(gripper):
+    rec = L.run_episode(KinematicRobot(), constant_policy(gripper=gripper), realtime=False)
+    assert rec.stop_reason == L.UNSAFE_ACTION and "gripper command" in rec.error and len(rec.sent) == 0
 
 
 def test_policy_exception_is_a_policy_error():

@@ -24,7 +24,7 @@ from traj2action.config import frozen
 
 from .gripper import GripperHysteresis
 from .interfaces import CameraError, Robot, RobotError
-from .safety import SafetyStop
+from .safety import SafetyConfig, SafetyStop, check_action
 
 PolicyFn = Callable[[dict[str, Any]], Mapping[str, Any]]
 
@@ -116,16 +116,26 @@ def _check_chunk(out: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray | None]
     """Policy output -> ((H, 7) actions, (H, 3) trajectory or None); malformed output is a policy error."""
     if not isinstance(out, Mapping) or C.ACTION not in out:
         raise _Stop(POLICY_ERROR, f"policy output needs an {C.ACTION!r} key, got {type(out).__name__}")
-    action = np.asarray(out[C.ACTION], dtype=np.float64)
+    action = _numeric(out[C.ACTION], C.ACTION)
     if action.ndim == 3 and action.shape[0] == 1:
         action = action[0]
     if action.ndim != 2 or action.shape[1] != C.ACTION_DIM or action.shape[0] == 0:
         raise _Stop(POLICY_ERROR, f"policy action chunk must be (H, {C.ACTION_DIM}), got {action.shape}")
     traj = out.get(C.TRAJECTORY)
     if traj is not None:
-        traj = np.asarray(traj, dtype=np.float64)
+        traj = _numeric(traj, C.TRAJECTORY)
         traj = traj[0] if traj.ndim == 3 and traj.shape[0] == 1 else traj
+        if traj.ndim != 2 or traj.shape[1] != 3:
+            raise _Stop(POLICY_ERROR, f"policy trajectory chunk must be (H, 3), got {traj.shape}")
     return action, traj
+
+
+def _numeric(value: Any, key: str) -> np.ndarray:
+    """A float64 array of the policy's ``key``; ragged or non-numeric output is a policy error, not a crash."""
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise _Stop(POLICY_ERROR, f"policy {key!r} is not a numeric array: {e}") from None
 
 
 class _Episode:
@@ -177,10 +187,11 @@ class _Episode:
         if len(self.sent) >= self.cfg.max_steps:
             raise _Stop(MAX_STEPS)
         self.wait_tick()
-        action = np.array(commanded, dtype=np.float64)
-        if action.shape == (C.ACTION_DIM,) and np.isfinite(action[6]):
-            action[6] = self.gripper(action[6])
         try:
+            # The policy's own command is checked (shape, finite, step sizes, gripper in [-1, 1]) before
+            # the gripper hysteresis turns any number into +-1: a gripper command of 50 is unsafe, not "close".
+            action = check_action(commanded, getattr(self.robot, "safety", None) or SafetyConfig())
+            action[6] = self.gripper(action[6])
             sent = np.asarray(self.robot.send_action(action), dtype=np.float64)
         except SafetyStop as e:
             raise _Stop(UNSAFE_ACTION, str(e)) from e
