@@ -485,3 +485,80 @@ def test_absurd_physical_values_are_refused(good):
     pq.write_table(t, p)
     with pytest.raises(DatasetError, match=r"field 'action': \|value\| > 10000 at row 5 \(episode 0\)"):
         Dataset(good).column(C.ACTION)
+
+
+def test_bit_flipped_mp4s_are_dataset_errors_naming_the_file(good):
+    """Random bit flips anywhere in the file (200 damaged copies): each read gives the episode's frames or a
+    DatasetError naming file and field (they gave IndexError, AttributeError, ValueError, UnicodeDecodeError)."""
+    p = good / f"videos/{C.IMAGE_LEFT}/chunk-000/file-000.mp4"
+    original = p.read_bytes()
+    errors = 0
+    for seed in range(200):
+        raw = bytearray(original)
+        rng = np.random.default_rng(seed)
+        for i in rng.integers(0, len(raw), size=int(rng.integers(1, 20))):
+            raw[i] ^= 1 << int(rng.integers(8))
+        p.write_bytes(bytes(raw))
+        ds = Dataset(good)
+        for k in range(ds.num_episodes):
+            try:
+                frames = ds.frames(C.IMAGE_LEFT, k)
+            except DatasetError as e:
+                assert "file-000.mp4" in str(e) and C.IMAGE_LEFT in str(e)
+                errors += 1
+            else:  # damage the decoder survives still yields the episode's frames
+                assert frames.shape == (12, 32, 32, 3)
+    assert errors > 100
+
+
+@pytest.mark.parametrize(
+    "info_change, message",
+    [
+        (lambda i: [i], r"info\.json: must be a JSON object, got a list"),
+        (lambda i: {**i, "features": []}, r"field 'features': must be a non-empty mapping"),
+        (lambda i: {**i, "features": {}}, r"field 'features': must be a non-empty mapping"),
+        (lambda i: {**i, "fps": float("nan")}, r"field 'fps': must be a positive finite number"),
+        (lambda i: {**i, "fps": float("inf")}, r"field 'fps': must be a positive finite number"),
+        (lambda i: {**i, "embodiment": "robott"}, r"field 'embodiment': 'robott' is not one of robot, human"),
+        (
+            lambda i: {**i, "features": {**i["features"], C.STATE: {"dtype": "float32", "shape": ["x"]}}},
+            rf"field '{C.STATE}': shape must be a list of integers",
+        ),
+    ],
+)
+def test_damaged_info_json_is_a_dataset_error_naming_the_field(good, info_change, message):
+    info = json.loads((good / "meta/info.json").read_text())
+    (good / "meta/info.json").write_text(json.dumps(info_change(info)))
+    with pytest.raises(DatasetError, match=message):
+        Dataset(good)
+
+
+def test_train_on_a_dataset_with_bad_json_names_the_file(good, tmp_path, capsys):
+    (good / "meta/info.json").write_text('{"codebase_version": "v3.0", "fps": 30,')
+    code = main(
+        ["train", "--preset", "tiny", "--robot", str(good), "--out", str(tmp_path / "run"), "--steps", "1"]
+    )
+    assert code != 0
+    err = capsys.readouterr().err
+    assert "info.json" in err and "not valid JSON" in err and "Traceback" not in err
+
+
+def test_dataset_and_checkpoint_files_honour_the_umask(tmp_path):
+    """Written through temporary files, they still get 0666 less the umask (mkstemp made them 0600)."""
+    import os
+    import stat
+
+    from traj2action.model import MODEL_PRESETS, build_policy, save_pretrained, unit_stats
+
+    old = os.umask(0o022)
+    try:
+        root = write_synthetic(tmp_path / "ds", "robot", episodes=1, length=6, image_size=32)
+        cfg = MODEL_PRESETS["tiny"]
+        ckpt = save_pretrained(build_policy(cfg, unit_stats(cfg)), tmp_path / "ckpt")
+    finally:
+        os.umask(old)
+    files = [p for d in (root, ckpt) for p in d.rglob("*") if p.is_file()]
+    assert len(files) > 5
+    assert {stat.S_IMODE(p.stat().st_mode) for p in files} == {0o644}, [
+        (str(p), oct(stat.S_IMODE(p.stat().st_mode))) for p in files
+    ]

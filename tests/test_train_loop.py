@@ -2,6 +2,8 @@
 
 import importlib.util
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -251,3 +253,95 @@ def test_nan_weights_are_never_saved_and_the_run_is_not_reported_finished(tmp_pa
     info = json.loads((run / "run.json").read_text())
     assert info["status"] == "failed" and "FloatingPointError" in info["error"]
     assert ck.latest_checkpoint(run).name == ck.step_dir_name(2)
+
+
+@pytest.mark.parametrize("damaged", ["metrics.jsonl", "train_config.json", "run.json"])
+def test_a_half_written_json_does_not_block_resume(tmp_path, damaged):
+    """As a full disk or a kill leaves them: a torn last metrics line, a torn train_config.json (the
+    checkpoint holds a copy) or run.json (rebuilt); the resumed run ends where an uninterrupted one does."""
+    straight = train(_cfg(), tmp_path / "a", _data(), progress=False)
+    run = tmp_path / "b"
+    train(_cfg("steps=2"), run, _data(), progress=False)
+    path = run / damaged
+    if damaged == "metrics.jsonl":
+        with open(path, "a") as f:
+            f.write('{"step": 3, "loss": 0.')
+    else:
+        path.write_text(path.read_text()[:40])
+    resumed = train(_cfg(), run, _data(), progress=False)
+    assert resumed.resumed_from == 2 and resumed.step == 3
+    assert resumed.last_losses["loss"] == pytest.approx(straight.last_losses["loss"])
+    assert [m["step"] for m in read_metrics(run)] == [1, 2, 3]
+    assert json.loads((run / "run.json").read_text())["status"] == "finished"
+
+
+def test_a_full_disk_is_one_clear_error_and_run_json_stays_truthful(tmp_path, monkeypatch):
+    import errno
+
+    from traj2action.errors import RunError
+
+    real_save = ck.save_checkpoint
+
+    def full_disk(run_dir, step, *a, **k):
+        if step == 2:
+            raise OSError(errno.ENOSPC, "No space left on device", str(run_dir / "checkpoints"))
+        return real_save(run_dir, step, *a, **k)
+
+    monkeypatch.setattr(ck, "save_checkpoint", full_disk)
+    run = tmp_path / "full"
+    with pytest.raises(RunError, match=r"no space left on the device .*checkpoints.*step_000001"):
+        train(_cfg(), run, _data(), progress=False)
+    info = json.loads((run / "run.json").read_text())
+    assert info["status"] == "failed" and "No space left" in info["error"]
+
+
+def test_same_size_corruption_of_a_checkpoint_is_refused_by_its_checksum(tmp_path):
+    run = tmp_path / "r"
+    train(_cfg("steps=1"), run, _data(), progress=False)
+    path = run / ck.CHECKPOINTS / ck.step_dir_name(1)
+    weights = path / ck.PRETRAINED / "model.safetensors"
+    raw = bytearray(weights.read_bytes())
+    raw[-10] ^= 0xFF  # same size, one byte of a weight changed
+    weights.write_bytes(bytes(raw))
+    assert ck.verify_checkpoint(path) == 1  # listing checks sizes only (cheap)
+    with pytest.raises(ck.CheckpointError, match=r"model\.safetensors does not match its SHA-256"):
+        ck.resolve_checkpoint(run)
+    with pytest.raises(ck.CheckpointError, match="SHA-256"):
+        train(_cfg("steps=2"), run, _data(), progress=False)  # never resumed from
+
+
+def test_a_kill_while_pruning_or_replacing_leaves_no_half_checkpoint(tmp_path, monkeypatch):
+    import shutil
+
+    run = tmp_path / "r"
+    train(_cfg("keep_checkpoints=0"), run, _data(), progress=False)
+    real_rmtree = shutil.rmtree
+
+    def killed_rmtree(path, *a, **k):
+        raise KeyboardInterrupt  # killed mid-delete
+
+    monkeypatch.setattr(shutil, "rmtree", killed_rmtree)
+    with pytest.raises(KeyboardInterrupt):
+        ck.prune(run, keep=1)
+    monkeypatch.setattr(shutil, "rmtree", real_rmtree)
+    names = sorted(p.name for p in (run / ck.CHECKPOINTS).iterdir())
+    assert [n for n in names if n.startswith("step_")] == ["step_000002", "step_000003"]  # step 1 left whole
+    assert [s for s, _ in ck.list_checkpoints(run)] == [2, 3]
+    ck.remove_stale(run)
+    assert sorted(p.name for p in (run / ck.CHECKPOINTS).iterdir()) == ["step_000002", "step_000003"]
+
+    real_replace = os.replace
+
+    def killed_between_renames(src, dst):
+        if Path(dst).name == "step_000003":  # the old step 3 is already aside; the new one never arrives
+            raise KeyboardInterrupt
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", killed_between_renames)
+    with pytest.raises(KeyboardInterrupt):
+        ck.save_checkpoint(run, 3, lambda d: d.mkdir(), {"step": 3}, {})
+    monkeypatch.setattr(os, "replace", real_replace)
+    assert not (run / ck.CHECKPOINTS / "step_000003").exists()
+    ck.remove_stale(run)  # puts the old step 3 back
+    assert [s for s, _ in ck.list_checkpoints(run)] == [2, 3]
+    ck.resolve_checkpoint(run / ck.CHECKPOINTS / "step_000003")

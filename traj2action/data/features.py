@@ -80,12 +80,21 @@ def _environment_state(dim: int) -> dict[str, Any]:
 
 def normalise_features(features: Mapping[str, Any], where: Any = None) -> dict[str, Any]:
     """Copy of a features dict with list shapes, checked dtypes, and the default index columns added."""
+    if not isinstance(features, Mapping) or not features:
+        raise DatasetError(
+            where, "features", f"must be a non-empty mapping of feature names, got {features!r:.60}"
+        )
     out: dict[str, Any] = {}
     for key, ft in features.items():
         if not isinstance(ft, Mapping) or "dtype" not in ft or "shape" not in ft:
             raise DatasetError(where, key, "a feature needs 'dtype' and 'shape'")
         ft = copy.deepcopy(dict(ft))
-        ft["shape"] = [int(s) for s in ft["shape"]]
+        try:
+            ft["shape"] = [int(s) for s in ft["shape"]]
+        except (TypeError, ValueError):
+            raise DatasetError(where, key, f"shape must be a list of integers, got {ft['shape']!r}") from None
+        if any(s < 1 for s in ft["shape"]):
+            raise DatasetError(where, key, f"shape must be positive, got {ft['shape']}")
         ft.setdefault("names", None)
         if ft["dtype"] in ("video", "image"):
             if len(ft["shape"]) != 3 or ft["shape"][2] != 3:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -12,26 +11,21 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from traj2action.files import fsync, temp_path
+
+from . import layout as L
 from .errors import DatasetError
 
 
 def _tmp(path: Path, suffix: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    return Path(name)
-
-
-def _fsync(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
+    return temp_path(path, suffix)
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
     tmp = _tmp(path, ".tmp.json")
     try:
         tmp.write_text(json.dumps(data, indent=4, ensure_ascii=False) + "\n")
-        _fsync(tmp)
+        fsync(tmp)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -42,7 +36,7 @@ def write_parquet_atomic(path: Path, table: pa.Table) -> None:
     tmp = _tmp(path, ".tmp.parquet")
     try:
         pq.write_table(table, tmp, compression="snappy")
-        _fsync(tmp)
+        fsync(tmp)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -56,6 +50,15 @@ def read_json(path: Path) -> Any:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(path, None, f"not valid JSON ({e})") from e
+
+
+def read_info(root: Path) -> dict[str, Any]:
+    """``meta/info.json`` of the dataset at ``root``; it must be a JSON object."""
+    path = Path(root) / L.INFO_PATH
+    info = read_json(path)
+    if not isinstance(info, dict):
+        raise DatasetError(path, None, f"must be a JSON object, got a {type(info).__name__}")
+    return info
 
 
 def read_jsonl(path: Path) -> list[dict]:

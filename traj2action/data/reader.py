@@ -7,7 +7,6 @@ memory-bounded LRU cache (one per process, so each loader worker has its own).
 
 from __future__ import annotations
 
-import json
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,7 @@ from traj2action import constants as C
 from . import layout as L
 from .errors import DatasetError
 from .features import camera_keys, data_keys, infer_embodiment, normalise_features
-from .io import arrow_to_numpy, read_json, read_jsonl, read_parquet
+from .io import arrow_to_numpy, read_info, read_json, read_jsonl, read_parquet
 from .video import decode_range
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
@@ -77,7 +76,7 @@ class Dataset:
         if not self.root.is_dir():
             raise DatasetError(self.root, None, "dataset folder does not exist")
         info_path = self.root / L.INFO_PATH
-        self.info: dict[str, Any] = read_json(info_path)
+        self.info: dict[str, Any] = read_info(self.root)
         for k in ("codebase_version", "fps", "features"):
             if k not in self.info:
                 raise DatasetError(info_path, k, "required key is missing")
@@ -90,11 +89,17 @@ class Dataset:
             self.fps = float(self.info["fps"])
         except (TypeError, ValueError) as e:
             raise DatasetError(info_path, "fps", f"not a number: {self.info['fps']!r}") from e
-        if self.fps <= 0:
-            raise DatasetError(info_path, "fps", f"must be positive, got {self.fps}")
+        if not 0 < self.fps < float("inf"):  # NaN fails this too
+            raise DatasetError(
+                info_path, "fps", f"must be a positive finite number, got {self.info['fps']!r}"
+            )
         self.features: dict[str, Any] = normalise_features(self.info["features"], info_path)
         self.robot_type = self.info.get("robot_type")
         self.embodiment: str = self.info.get(L.INFO_EMBODIMENT) or infer_embodiment(self.features)
+        if self.embodiment not in C.EMBODIMENTS:
+            raise DatasetError(
+                info_path, L.INFO_EMBODIMENT, f"{self.embodiment!r} is not one of {', '.join(C.EMBODIMENTS)}"
+            )
         self.camera_keys = camera_keys(self.features)
         self.video_keys = [k for k in self.camera_keys if self.features[k]["dtype"] == "video"]
         self.data_keys = [k for k in data_keys(self.features)]
@@ -551,7 +556,3 @@ class Dataset:
             f"Dataset({str(self.root)!r}, {self.version}, {self.embodiment}, {self.num_episodes} episodes, "
             f"{self.num_frames} frames, {self.fps:g} fps)"
         )
-
-
-def load_info(root: str | Path) -> dict:
-    return json.loads((Path(root) / L.INFO_PATH).read_text())

@@ -11,10 +11,11 @@ from __future__ import annotations
 import fractions
 import functools
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from traj2action.files import temp_path
 
 from .errors import DatasetError
 
@@ -84,10 +85,7 @@ def encode_frames(path: Path, frames: np.ndarray, fps: float, encoder: str | Non
 
 
 def _tmp_next_to(path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.mp4", dir=path.parent)
-    os.close(fd)
-    return Path(name)
+    return temp_path(path, ".tmp.mp4")
 
 
 def probe(path: Path) -> dict | None:
@@ -202,6 +200,12 @@ def decode_range(path: Path, from_s: float, to_s: float, fps: float, key: str | 
                 seen[i] = True
     except av.error.FFmpegError as e:
         raise DatasetError(path, key, f"cannot decode video: {e}") from e
+    except (IndexError, AttributeError, TypeError, ValueError) as e:
+        # A damaged container reaches the decoder's Python side as any of these (no video stream, frames
+        # without timestamps or of another size, undecodable metadata): the file is at fault, not the call.
+        raise DatasetError(
+            path, key, f"cannot decode video, the file is damaged ({type(e).__name__}: {e})"
+        ) from e
     if not seen.all():
         missing = np.flatnonzero(~seen)
         raise DatasetError(

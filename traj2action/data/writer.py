@@ -24,7 +24,7 @@ from . import layout as L
 from . import stats as S
 from .errors import DatasetError
 from .features import camera_keys, check_value, data_keys, infer_embodiment, normalise_features
-from .io import numpy_to_arrow, read_json, read_parquet, write_json_atomic, write_parquet_atomic
+from .io import numpy_to_arrow, read_parquet, write_json_atomic, write_parquet_atomic
 from .video import append_episode, can_append, default_encoder, video_info
 
 _AUTO = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -431,7 +431,3 @@ class DatasetWriter:
         return (
             f"DatasetWriter({self.root}, {self.embodiment}, {self.num_episodes} episodes, {self.fps:g} fps)"
         )
-
-
-def read_info(root: Path) -> dict:
-    return read_json(Path(root) / L.INFO_PATH)

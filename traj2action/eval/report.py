@@ -3,25 +3,22 @@
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from traj2action.files import atomic_write
 from traj2action.robot.control_loop import EpisodeRecord
 
 REPORT = "report.json"
 
 
 def write_json(path: Path, data: Any) -> None:
-    """Write JSON through a temporary file and ``os.replace``, so a report is never half-written."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2, default=_jsonable) + "\n")
-    os.replace(tmp, path)
+    """Write JSON atomically (``traj2action.files``), so a report is never half-written."""
+    with atomic_write(Path(path), ".tmp.json") as tmp:
+        tmp.write_text(json.dumps(data, indent=2, default=_jsonable) + "\n")
 
 
 def _jsonable(x: Any) -> Any:

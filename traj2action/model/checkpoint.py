@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 
 from traj2action.config import ConfigError, diff, from_dict, to_dict
+from traj2action.files import atomic_write
 from traj2action.model.config import ModelConfig
 from traj2action.model.policy import Traj2ActionPolicy
 from traj2action.model.tokenizer import TOKENIZER_DIR
@@ -30,9 +30,8 @@ class CheckpointError(ValueError):
 
 
 def _write_atomic(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        write(tmp)
 
 
 def save_pretrained(policy: Traj2ActionPolicy, directory: str | Path) -> Path:

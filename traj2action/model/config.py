@@ -158,8 +158,8 @@ class ModelConfig:
             raise ConfigError(
                 "tokenizer=paligemma needs tokenizer_path (a local directory with tokenizer.json)"
             )
-        if self.tokenizer == "bytes" and self.vocab_size != 258:
-            raise ConfigError(f"tokenizer=bytes has 258 ids; vocab_size is {self.vocab_size}")
+        if self.tokenizer == "bytes" and self.vocab_size < 258:
+            raise ConfigError(f"tokenizer=bytes needs vocab_size >= 258 (its ids), got {self.vocab_size}")
         if self.tokenizer == "words" and not 3 < self.vocab_size <= 1 << 20:
             raise ConfigError(f"tokenizer=words needs 3 < vocab_size <= 2**20, got {self.vocab_size}")
         return self

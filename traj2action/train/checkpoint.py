@@ -8,16 +8,21 @@ Layout of a run directory::
         training_state.pt                 optimiser, scheduler, RNG states, step, samples seen
         train_config.json                 copy of the run's TrainConfig
         data.json                         the training datasets, their sizes and language tasks
-        COMPLETE                          written last: JSON manifest of every file and its size
+        COMPLETE                          written last: JSON manifest of every file, its size and SHA-256
 
 A checkpoint is written into a hidden temporary folder beside its final place, every file is fsynced, the
 manifest is written last, and only then is the folder renamed into place (``os.replace``). A save killed at
 any moment therefore leaves either nothing or a stale temporary folder that no reader will look at, and a
-folder whose files do not match its manifest is refused.
+folder whose files do not match its manifest is refused: sizes whenever checkpoints are listed, checksums
+too when one is loaded (same-size corruption). Folders leave by a rename first (pruning, or a step saved
+again), so a kill mid-delete leaves a hidden folder that the next run clears, never a half-deleted
+``step_*``; a replaced step's old folder is kept until the new one is in place, and put back if the new one
+never arrived.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -28,6 +33,8 @@ from typing import Any
 
 import torch
 
+from traj2action.files import read_json, write_json_atomic
+
 CHECKPOINTS = "checkpoints"
 PRETRAINED = "pretrained"
 TRAINING_STATE = "training_state.pt"
@@ -35,7 +42,8 @@ TRAIN_CONFIG = "train_config.json"
 DATA_SUMMARY = "data.json"  # datasets, sizes and language tasks the checkpoint was trained on
 MARKER = "COMPLETE"
 _STEP_DIR = re.compile(r"^step_(\d{6,})$")
-_TMP_PREFIX = ".tmp-"
+_TMP_PREFIX = ".tmp-"  # a save in progress, or a folder being deleted
+_OLD_PREFIX = ".old-"  # a replaced checkpoint, kept until its replacement is in place
 
 
 class CheckpointError(ValueError):
@@ -62,12 +70,28 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _manifest(root: Path) -> dict[str, int]:
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _manifest(root: Path) -> dict[str, dict[str, Any]]:
     return {
-        str(p.relative_to(root)): p.stat().st_size
+        str(p.relative_to(root)): {"size": p.stat().st_size, "sha256": _sha256(p)}
         for p in sorted(root.rglob("*"))
         if p.is_file() and p.name != MARKER
     }
+
+
+def _remove(path: Path) -> None:
+    """Rename ``path`` out of the checkpoint namespace, then delete it (a kill mid-way leaves a hidden
+    folder that :func:`remove_stale` clears)."""
+    trash = path.parent / f"{_TMP_PREFIX}rm-{path.name}-{os.getpid()}"
+    os.replace(path, trash)
+    shutil.rmtree(trash, ignore_errors=True)
 
 
 def save_checkpoint(
@@ -92,24 +116,29 @@ def save_checkpoint(
     tmp.mkdir()
     write_pretrained(tmp / PRETRAINED)
     torch.save(training_state, tmp / TRAINING_STATE)
-    (tmp / TRAIN_CONFIG).write_text(json.dumps(config, indent=2) + "\n")
+    write_json_atomic(tmp / TRAIN_CONFIG, config)
     for name, obj in (extra_json or {}).items():
-        (tmp / name).write_text(json.dumps(obj, indent=2) + "\n")
+        write_json_atomic(tmp / name, obj)
     _fsync_tree(tmp)
     marker = {"step": step, "files": _manifest(tmp)}
     with open(tmp / MARKER, "w") as f:
         json.dump(marker, f, indent=2)
         f.flush()
         os.fsync(f.fileno())
+    old = None
     if final.exists():  # an identical step re-saved (e.g. a resumed run saving its start again)
-        shutil.rmtree(final)
+        old = root / f"{_OLD_PREFIX}{final.name}-{os.getpid()}"
+        os.replace(final, old)
     os.replace(tmp, final)
     _fsync_dir(root)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
     return final
 
 
-def verify_checkpoint(path: Path) -> int:
-    """Raise :class:`CheckpointError` unless ``path`` is a complete checkpoint; return its step."""
+def verify_checkpoint(path: Path, checksums: bool = False) -> int:
+    """Raise :class:`CheckpointError` unless ``path`` is a complete checkpoint; return its step. Sizes are
+    always compared with the manifest, SHA-256 sums too with ``checksums`` (before loading one)."""
     path = Path(path)
     if not path.is_dir():
         raise CheckpointError(f"{path}: not a directory")
@@ -123,12 +152,15 @@ def verify_checkpoint(path: Path) -> int:
         files, step = dict(info["files"]), int(info["step"])
     except (ValueError, KeyError, TypeError) as e:
         raise CheckpointError(f"{marker}: unreadable marker ({e})") from e
-    for rel, size in files.items():
+    for rel, entry in files.items():
         f = path / rel
         if not f.is_file():
             raise CheckpointError(f"{path}: file {rel} listed in {MARKER} is missing")
+        size, digest = (entry, None) if isinstance(entry, int) else (entry["size"], entry.get("sha256"))
         if f.stat().st_size != size:
             raise CheckpointError(f"{path}: file {rel} has {f.stat().st_size} bytes, {MARKER} says {size}")
+        if checksums and digest is not None and _sha256(f) != digest:
+            raise CheckpointError(f"{path}: file {rel} does not match its SHA-256 in {MARKER} (corrupted)")
     for required in (PRETRAINED, TRAINING_STATE, TRAIN_CONFIG):
         if not (path / required).exists():
             raise CheckpointError(f"{path}: {required} is missing")
@@ -162,7 +194,7 @@ def resolve_checkpoint(path: Path) -> Path:
     if not path.exists():
         raise CheckpointError(f"{path}: no such checkpoint or run directory")
     if (path / MARKER).exists() or _STEP_DIR.match(path.name):
-        verify_checkpoint(path)
+        verify_checkpoint(path, checksums=True)
         return path
     latest = latest_checkpoint(path)
     if latest is None:
@@ -170,13 +202,21 @@ def resolve_checkpoint(path: Path) -> Path:
             f"{path}: not a checkpoint (no {MARKER} marker) and not a run with a complete checkpoint under "
             f"{CHECKPOINTS}/"
         )
+    verify_checkpoint(latest, checksums=True)
     return latest
 
 
 def remove_stale(run_dir: Path) -> list[Path]:
-    """Delete temporary folders left by killed saves; return what was removed."""
+    """Delete folders left by killed saves and deletes; return what was removed. A replaced checkpoint whose
+    replacement never arrived (a kill between the two renames) is put back instead."""
     root = Path(run_dir) / CHECKPOINTS
-    stale = [p for p in root.glob(f"{_TMP_PREFIX}*")] if root.is_dir() else []
+    if not root.is_dir():
+        return []
+    for old in sorted(root.glob(f"{_OLD_PREFIX}*")):
+        name = old.name[len(_OLD_PREFIX) :].rsplit("-", 1)[0]
+        if _STEP_DIR.match(name) and not (root / name).exists():
+            os.replace(old, root / name)
+    stale = [*root.glob(f"{_TMP_PREFIX}*"), *root.glob(f"{_OLD_PREFIX}*")]
     for p in stale:
         shutil.rmtree(p, ignore_errors=True)
     return stale
@@ -187,7 +227,7 @@ def prune(run_dir: Path, keep: int) -> None:
     if keep <= 0:
         return
     for _, p in list_checkpoints(run_dir)[:-keep]:
-        shutil.rmtree(p, ignore_errors=True)
+        _remove(p)
 
 
 def load_training_state(path: Path) -> dict[str, Any]:
@@ -195,10 +235,10 @@ def load_training_state(path: Path) -> dict[str, Any]:
 
 
 def load_train_config(path: Path) -> dict[str, Any]:
-    return json.loads((Path(path) / TRAIN_CONFIG).read_text())
+    return read_json(Path(path) / TRAIN_CONFIG, "training config")
 
 
 def load_data_summary(path: Path) -> dict[str, Any]:
     """The training-data summary of a checkpoint ({} for checkpoints saved without one)."""
     f = Path(path) / DATA_SUMMARY
-    return json.loads(f.read_text()) if f.is_file() else {}
+    return read_json(f, "training-data summary") if f.is_file() else {}

@@ -105,13 +105,13 @@ def fit_environment_state_dim(cfg: TrainConfig, robot: Sequence[str | Path]) -> 
     """The model's input sizes that follow the data: a model that reads the environment state is sized from
     the robot datasets (it differs per task: 7 numbers per object; datasets that disagree are left to
     :func:`check_datasets`)."""
-    from traj2action.data.reader import load_info
+    from traj2action.data.io import read_info
 
     model = cfg.model
     if model.environment_state_dim > 0:
         dims = set()
         for root in robot:
-            ft = load_info(root).get("features", {}).get(C.ENVIRONMENT_STATE)
+            ft = read_info(root).get("features", {}).get(C.ENVIRONMENT_STATE)
             dims.add(int(np.prod(ft["shape"])) if ft else 0)
         if len(dims) == 1 and 0 not in dims:
             model = dataclasses.replace(model, environment_state_dim=dims.pop())

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import importlib.util
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Mapping
@@ -26,6 +26,8 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from traj2action.config import ConfigError, diff, from_dict, to_dict
+from traj2action.errors import RunError
+from traj2action.files import FileFormatError, atomic_write, read_json, read_jsonl, write_json_atomic
 from traj2action.model.policy import InputError
 
 from . import checkpoint as ck
@@ -90,7 +92,7 @@ def check_resume_config(run_dir: Path, cfg: TrainConfig, data_summary: Mapping[s
             )
         return
     try:
-        saved = from_dict(TrainConfig, json.loads(saved_path.read_text()))
+        saved = from_dict(TrainConfig, _saved_config(Path(run_dir)))
     except ConfigError as e:  # a field this version no longer has (e.g. data.robot_fps)
         raise ConfigError(
             f"{saved_path}: {e}; the run was made by another traj2action version, use a new --out"
@@ -103,39 +105,55 @@ def check_resume_config(run_dir: Path, cfg: TrainConfig, data_summary: Mapping[s
         )
     info_path = Path(run_dir) / RUN_INFO
     if info_path.exists():
-        before = json.loads(info_path.read_text()).get("data", {}).get("datasets")
+        before = _read_run_info(Path(run_dir)).get("data", {}).get("datasets")
         now = data_summary.get("datasets")
         if before is not None and before != now:
             raise ConfigError(f"{run_dir} was trained on other datasets: {before} != {now}")
 
 
+def _saved_config(run_dir: Path) -> dict[str, Any]:
+    """The run's saved TrainConfig; a damaged ``train_config.json`` (a kill or a full disk while writing it,
+    before writes were atomic) falls back to the copy inside the latest checkpoint."""
+    try:
+        return read_json(run_dir / ck.TRAIN_CONFIG, "training config")
+    except FileFormatError as e:
+        latest = ck.latest_checkpoint(run_dir)
+        if latest is None:
+            raise
+        print(f"[train] {e}; using the copy in {latest}", file=sys.stderr)
+        return ck.load_train_config(latest)
+
+
 def _truncate_metrics(run_dir: Path, step: int) -> None:
-    """Drop metric lines logged after the checkpoint a run resumes from (those steps are replayed)."""
+    """Drop metric lines logged after the checkpoint a run resumes from (those steps are replayed), and a
+    torn last line."""
     path = Path(run_dir) / METRICS
     if not path.exists():
         return
-    keep = [
-        line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step
-    ]
-    path.write_text("".join(line + "\n" for line in keep))
+    keep = [r for r in read_jsonl(path) if r.get("step", 0) <= step]
+    with atomic_write(path) as tmp:
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in keep))
 
 
 def read_metrics(run_dir: Path) -> list[dict[str, float]]:
-    path = Path(run_dir) / METRICS
-    return (
-        [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
-    )
+    return read_jsonl(Path(run_dir) / METRICS)
 
 
 def _write_run_info(run_dir: Path, info: dict[str, Any]) -> None:
-    tmp = Path(run_dir) / f".{RUN_INFO}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(info, indent=2) + "\n")
-    os.replace(tmp, Path(run_dir) / RUN_INFO)
+    write_json_atomic(Path(run_dir) / RUN_INFO, info)
 
 
 def _read_run_info(run_dir: Path) -> dict[str, Any]:
+    """``run.json``, or {} if there is none; a damaged one is reported and started afresh (the checkpoints
+    and metrics hold the run's state; run.json only describes it)."""
     path = Path(run_dir) / RUN_INFO
-    return json.loads(path.read_text()) if path.exists() else {}
+    if not path.exists():
+        return {}
+    try:
+        return read_json(path, "run record")
+    except FileFormatError as e:
+        print(f"[train] {e}; starting a new run record", file=sys.stderr)
+        return {"damaged_run_record_replaced": time.strftime("%Y-%m-%dT%H:%M:%S")}
 
 
 @dataclasses.dataclass
@@ -181,7 +199,7 @@ def train(
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
         ck.remove_stale(run_dir)
-        (run_dir / ck.TRAIN_CONFIG).write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+        write_json_atomic(run_dir / ck.TRAIN_CONFIG, to_dict(cfg))
     accelerator.wait_for_everyone()
 
     if cfg.torch_threads > 0:
@@ -189,6 +207,7 @@ def train(
     latest = ck.latest_checkpoint(run_dir)
     seed_everything(cfg.seed + accelerator.process_index)
     if latest is not None:
+        ck.verify_checkpoint(latest, checksums=True)  # same-size corruption is refused, not resumed from
         policy = load_pretrained(latest / ck.PRETRAINED)
         state = ck.load_training_state(latest)
         start = int(state["step"])
@@ -352,7 +371,13 @@ def train(
         if main:
             failed = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
             info.update(status=failed, error=f"{type(err).__name__}: {err}")
-            _write_run_info(run_dir, info)
+            with contextlib.suppress(OSError):  # on a full disk even this may not fit
+                _write_run_info(run_dir, info)
+        if isinstance(err, OSError) and err.errno == errno.ENOSPC:
+            raise RunError(
+                f"no space left on the device while writing {err.filename or run_dir}; the run stopped at "
+                f"its last checkpoint ({ck.latest_checkpoint(run_dir)}) and resumes from it once there is room"
+            ) from err
         raise
     bar.close()
     wall = time.monotonic() - t_start
