@@ -108,6 +108,13 @@ def test_an_out_of_range_gripper_command_is_unsafe_not_clipped_by_the_hysteresis
     assert rec.stop_reason == L.UNSAFE_ACTION and "gripper command" in rec.error and len(rec.sent) == 0
 
 
+def test_a_sampled_gripper_overshoot_still_closes_the_gripper():
+    """A trained policy's -1.08 or 1.6 (flow-sample overshoot) is an open or close command, not a stop: the
+    strict check stopped every SRP and SPC trial at once."""
+    rec = L.run_episode(KinematicRobot(), constant_policy(gripper=1.6), max_steps=4, realtime=False)
+    assert rec.stop_reason == L.MAX_STEPS and rec.sent[:, 6].tolist() == [1, 1, 1, 1]
+
+
 def test_policy_exception_is_a_policy_error():
     def fn(obs):
         raise RuntimeError("boom")

@@ -62,13 +62,20 @@ def test_gripper_slightly_out_of_range_is_clipped():
         (act(drot=(np.inf, 0, 0)), "NaN or inf"),
         (act((0.2, 0, 0)), "stop_translation_m"),
         (act(drot=(0, 0, 1.0)), "stop_rotation_rad"),
-        (act(g=3.0), "outside [-1, 1]"),
+        (act(g=3.0), "outside [-1.05, 1.05]"),
         (np.zeros(6), "shape"),
     ],
 )
 def test_unsafe_actions_stop(bad, words):
     with pytest.raises(SafetyStop, match=words.replace("[", r"\[").replace("]", r"\]")):
         check_action(bad, CFG)
+
+
+def test_a_policy_command_may_overshoot_the_gripper_range_up_to_its_limit():
+    """Flow samples of a +-1 target overshoot; only nonsense is unsafe before the hysteresis."""
+    assert check_action(act(g=-2.4), CFG, policy_command=True)[6] == -2.4
+    with pytest.raises(SafetyStop, match=r"gripper command 50\.000 is outside \[-3, 3\]"):
+        check_action(act(g=50.0), CFG, policy_command=True)
 
 
 def test_gripper_hysteresis_table():

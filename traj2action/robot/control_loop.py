@@ -188,9 +188,10 @@ class _Episode:
             raise _Stop(MAX_STEPS)
         self.wait_tick()
         try:
-            # The policy's own command is checked (shape, finite, step sizes, gripper in [-1, 1]) before
-            # the gripper hysteresis turns any number into +-1: a gripper command of 50 is unsafe, not "close".
-            action = check_action(commanded, getattr(self.robot, "safety", None) or SafetyConfig())
+            # The policy's own command is checked (shape, finite, step sizes, gripper within
+            # max_gripper_command) before the hysteresis turns any number into +-1: 50 is unsafe, not "close".
+            safety = getattr(self.robot, "safety", None) or SafetyConfig()
+            action = check_action(commanded, safety, policy_command=True)
             action[6] = self.gripper(action[6])
             sent = np.asarray(self.robot.send_action(action), dtype=np.float64)
         except SafetyStop as e:

@@ -25,11 +25,16 @@ class SafetyConfig:
     max_rotation_rad: float = 0.1  # per step: axis-angle clipped to this angle
     stop_translation_m: float = 0.1  # per step: beyond this the action is rejected
     stop_rotation_rad: float = 0.5
-    gripper_tolerance: float = 0.05  # |gripper| above 1 + tolerance is rejected
+    gripper_tolerance: float = 0.05  # a sent |gripper| above 1 + tolerance is rejected
+    # The policy's own gripper command, before the hysteresis maps it to +-1: flow-matching samples of a +-1
+    # target overshoot (measured on trained sim policies: |g| > 1.05 in 3-26% of steps, up to 2.4), so only
+    # a command beyond this is unsafe (a 50 or a -1e6 means the policy is broken, not that it wants "close").
+    max_gripper_command: float = 3.0
 
 
-def check_action(action: np.ndarray, cfg: SafetyConfig) -> np.ndarray:
-    """(7,) float64 copy of ``action``; raises ``SafetyStop`` naming the problem."""
+def check_action(action: np.ndarray, cfg: SafetyConfig, policy_command: bool = False) -> np.ndarray:
+    """(7,) float64 copy of ``action``; raises ``SafetyStop`` naming the problem. ``policy_command``: the
+    policy's raw output, whose gripper may overshoot +-1 up to ``max_gripper_command``."""
     a = np.asarray(action, dtype=np.float64)
     if a.shape != (C.ACTION_DIM,):
         raise SafetyStop(f"action must have shape ({C.ACTION_DIM},), got {a.shape}")
@@ -43,8 +48,9 @@ def check_action(action: np.ndarray, cfg: SafetyConfig) -> np.ndarray:
         raise SafetyStop(
             f"rotation step {np.linalg.norm(a[3:6]):.4f} rad exceeds stop_rotation_rad={cfg.stop_rotation_rad}"
         )
-    if abs(a[6]) > 1.0 + cfg.gripper_tolerance:
-        raise SafetyStop(f"gripper command {a[6]:.3f} is outside [-1, 1]")
+    limit = cfg.max_gripper_command if policy_command else 1.0 + cfg.gripper_tolerance
+    if abs(a[6]) > limit:
+        raise SafetyStop(f"gripper command {a[6]:.3f} is outside [-{limit:g}, {limit:g}]")
     return a.copy()
 
 
