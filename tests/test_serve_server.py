@@ -120,7 +120,7 @@ def test_frame_beyond_the_hard_limit_closes_only_that_connection(port):
 
     with wsc.connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
         ws.recv()
-        ws.send(b"\x00" * 900_000)  # > 4 x max_message_bytes
+        ws.send(b"\x00" * 900_000)  # > hard_limit_factor x max_message_bytes
         with pytest.raises(websockets.ConnectionClosed) as e:
             ws.recv(timeout=10)
         assert e.value.rcvd.code == 1009
@@ -294,3 +294,58 @@ def test_run_cli_reports_an_unreachable_server(capsys):
     assert "cannot reach a policy server" in capsys.readouterr().err
     assert main(["run", "--server", "127.0.0.1:1", "--robot", "franka"]) == 2
     assert "needs a device config" in capsys.readouterr().err
+
+
+def test_the_default_bind_is_loopback():
+    assert ServerConfig().host == "127.0.0.1"
+
+
+def test_a_token_is_required_when_set_and_stock_openpi_clients_can_send_it():
+    import websockets
+
+    cfg = ServerConfig(host="127.0.0.1", port=0, token="s3cret")
+    with BackgroundServer(PolicyServer(known_policy, METADATA, config=cfg)) as p:
+        for token in (None, "wrong"):
+            with pytest.raises(ConnectionError, match="401"):
+                PolicyClient(f"127.0.0.1:{p}", token=token)
+        with PolicyClient(f"127.0.0.1:{p}", token="s3cret") as client:
+            assert client.infer(make_obs())["action"].shape == (H, 7)
+        stock = pytest.importorskip("openpi_client.websocket_client_policy")
+        assert stock.WebsocketClientPolicy(host="127.0.0.1", port=p, api_key="s3cret").get_server_metadata()
+        with pytest.raises(websockets.InvalidStatus):
+            wsc.connect(f"ws://127.0.0.1:{p}", additional_headers={"Authorization": "Bearer nope"})
+
+
+def test_connections_beyond_the_cap_are_refused_and_the_others_keep_working():
+    cfg = ServerConfig(host="127.0.0.1", port=0, max_connections=2)
+    with BackgroundServer(PolicyServer(known_policy, METADATA, config=cfg)) as p:
+        with PolicyClient(f"127.0.0.1:{p}") as a, PolicyClient(f"127.0.0.1:{p}") as b:
+            with pytest.raises(ConnectionError, match="503"):
+                PolicyClient(f"127.0.0.1:{p}")
+            assert a.infer(make_obs())["action"].shape == b.infer(make_obs())["action"].shape == (H, 7)
+        time.sleep(0.2)  # both closed: room again
+        with PolicyClient(f"127.0.0.1:{p}") as c:
+            assert c.infer(make_obs())["action"].shape == (H, 7)
+
+
+def test_non_finite_actions_are_an_error_reply_and_extreme_or_empty_inputs_are_refused(port):
+    def nan_policy(obs):
+        return {"action": np.full((H, 7), np.nan, np.float32)}
+
+    server = PolicyServer(nan_policy, config=ServerConfig(host="127.0.0.1", port=0))
+    with (
+        BackgroundServer(server) as p,
+        PolicyClient(f"127.0.0.1:{p}") as client,
+        pytest.raises(ServerError, match="action is not finite"),
+    ):
+        client.infer(make_obs())
+    with PolicyClient(f"127.0.0.1:{port}") as client:
+        huge = make_obs()
+        huge[C.STATE] = np.full(8, 1e38, np.float32)
+        with pytest.raises(ServerError, match=r"observation\.state: \|value\| > 10000"):
+            client.infer(huge)
+        empty = make_obs()
+        empty[f"{C.IMAGE_PREFIX}left"] = np.zeros((0, 16, 3), np.uint8)
+        with pytest.raises(ServerError, match=r"images\.left: expected uint8 \(H, W, 3\) with H, W >= 1"):
+            client.infer(empty)
+        assert client.infer(make_obs())["action"].shape == (H, 7)

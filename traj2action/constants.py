@@ -25,6 +25,11 @@ LANGUAGE_TOKENS = "observation.language.tokens"
 LANGUAGE_MASK = "observation.language.attention_mask"
 IMAGE_MASK_PREFIX = "observation.image_masks."
 
+# The features the model reads are metres, radians, gripper widths and commands: a value beyond this is a
+# damaged file or a broken client (a 1e30 action trained silently; a 1e38 state gave NaN actions), never a
+# real measurement. Datasets and the policy server refuse it.
+MAX_PHYSICAL = 1e4
+
 # Dimensions.
 STATE_DIM = 8  # xyz (3) + quaternion xyzw (4) + gripper width (1)
 # The state quaternion's sign: the hemisphere of the gripper pointing down (fingers closing along world x),

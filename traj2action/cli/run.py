@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -17,6 +18,11 @@ from pathlib import Path
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run a robot from a remote policy server", description=__doc__)
     p.add_argument("--server", required=True, help="policy server, host:port or ws://host:port")
+    p.add_argument(
+        "--token",
+        default=os.environ.get("TRAJ2ACTION_SERVE_TOKEN"),
+        help="the server's shared secret (default: $TRAJ2ACTION_SERVE_TOKEN)",
+    )
     p.add_argument("--robot", choices=("sim", "franka", "kinematic"), help="overrides the device config")
     p.add_argument("--config", type=Path, help="device config (.json/.toml); default: the simulation")
     p.add_argument("--task", help="sim task id (pwb, ptt, srp, spc); for real robots the instruction text")
@@ -67,7 +73,7 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--task for the simulation must be one of {C.TASKS}, got {args.task!r}")
     realtime = (not sim) if args.realtime is None else args.realtime
     try:
-        client = PolicyClient(args.server)
+        client = PolicyClient(args.server, token=args.token or None)
     except ConnectionError as e:
         print(f"traj2action run: error: {e}", file=sys.stderr)
         return 2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -13,7 +14,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--checkpoint", required=True, type=Path, help="run folder, checkpoint folder or pretrained/"
     )
-    p.add_argument("--host", default="0.0.0.0", help="interface to listen on (default: all)")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="interface to listen on (default: loopback only; 0.0.0.0 for every interface, with --token)",
+    )
+    p.add_argument(
+        "--token",
+        default=os.environ.get("TRAJ2ACTION_SERVE_TOKEN"),
+        help="shared secret clients must send (default: $TRAJ2ACTION_SERVE_TOKEN; none: no check)",
+    )
+    p.add_argument("--max-connections", type=int, default=8)
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--device", default="cpu")
     p.add_argument("--num-steps", type=int, default=None, help="Euler steps (default: the checkpoint's)")
@@ -49,8 +60,19 @@ def _run(args: argparse.Namespace) -> int:
         policy_fn,
         meta,
         spec,
-        ServerConfig(host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20)),
+        ServerConfig(
+            host=args.host,
+            port=args.port,
+            max_message_bytes=int(args.max_message_mb * 2**20),
+            max_connections=args.max_connections,
+            token=args.token or None,
+        ),
     )
+    if args.host not in ("127.0.0.1", "localhost", "::1") and not args.token:
+        print(
+            f"warning: serving on {args.host} without --token: anyone who reaches it drives the robot",
+            file=sys.stderr,
+        )
     print(f"serving {args.checkpoint} on ws://{args.host}:{args.port} (Ctrl-C stops)", file=sys.stderr)
     try:
         asyncio.run(server.serve_forever())

@@ -58,10 +58,8 @@ class FrameCache:
         self.bytes = 0
 
 
-# The features the model reads are metres, radians, gripper widths and commands: a value beyond this is a
-# damaged or foreign file (a 1e30 action trained silently before), never a real measurement.
-PHYSICAL = (C.STATE, C.ACTION, C.TRAJECTORY_STATE, C.ENVIRONMENT_STATE)
-MAX_PHYSICAL = 1e4
+PHYSICAL = (C.STATE, C.ACTION, C.TRAJECTORY_STATE, C.ENVIRONMENT_STATE)  # checked against C.MAX_PHYSICAL
+MAX_PHYSICAL = C.MAX_PHYSICAL
 
 
 class Dataset:

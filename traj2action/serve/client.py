@@ -27,14 +27,27 @@ class PolicyClient:
     control loop abandoned an earlier, slow call.
     """
 
-    def __init__(self, url: str, timeout_s: float | None = 30.0, open_timeout_s: float = 10.0):
+    def __init__(
+        self,
+        url: str,
+        timeout_s: float | None = 30.0,
+        open_timeout_s: float = 10.0,
+        token: str | None = None,
+    ):
         self.url = _uri(url)
         self.timeout_s = timeout_s
         self._lock = threading.Lock()
         self._stack = contextlib.ExitStack()
+        headers = {"Authorization": f"Api-Key {token}"} if token else None  # as openpi's client sends it
         try:
             self._ws = self._stack.enter_context(
-                ws_client.connect(self.url, compression=None, max_size=None, open_timeout=open_timeout_s)
+                ws_client.connect(
+                    self.url,
+                    compression=None,
+                    max_size=None,
+                    open_timeout=open_timeout_s,
+                    additional_headers=headers,
+                )
             )
         except (OSError, websockets.InvalidHandshake, TimeoutError) as e:
             raise ConnectionError(f"cannot reach a policy server at {self.url}: {e}") from e

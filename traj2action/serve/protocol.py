@@ -88,8 +88,10 @@ class ObservationSpec:
             img = obs.get(key)
             if not isinstance(img, np.ndarray):
                 problems.append(f"{key}: missing or not an array")
-            elif img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-                problems.append(f"{key}: expected uint8 (H, W, 3), got {img.dtype} {img.shape}")
+            elif img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3 or 0 in img.shape:
+                problems.append(
+                    f"{key}: expected uint8 (H, W, 3) with H, W >= 1, got {img.dtype} {img.shape}"
+                )
         vectors = {C.STATE: self.state_dim, C.TRAJECTORY_STATE: self.trajectory_dim}
         if self.environment_state_dim:
             vectors[C.ENVIRONMENT_STATE] = self.environment_state_dim
@@ -101,6 +103,8 @@ class ObservationSpec:
                 problems.append(f"{key}: expected numbers of shape ({dim},), got {v.dtype} {v.shape}")
             elif not np.all(np.isfinite(v)):
                 problems.append(f"{key}: contains NaN or inf")
+            elif np.abs(v).max(initial=0) > C.MAX_PHYSICAL:
+                problems.append(f"{key}: |value| > {C.MAX_PHYSICAL:g}, not metres or radians")
         if self.require_task and not isinstance(obs.get(C.TASK), str):
             problems.append(f"{C.TASK}: missing or not a string")
         if problems:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import hmac
 import http
 import logging
 import threading
@@ -34,11 +35,23 @@ PolicyFn = Callable[[dict[str, Any]], Mapping[str, Any]]
 
 @frozen
 class ServerConfig:
-    host: str = "0.0.0.0"
+    # Loopback unless asked: a policy server moves a robot, so another interface is an explicit choice
+    # (``--host 0.0.0.0``), best with ``token``.
+    host: str = "127.0.0.1"
     port: int = 8000  # 0 picks a free port
     max_message_bytes: int = 16 * 2**20  # larger requests get an error reply
-    hard_limit_factor: int = 4  # frames beyond factor * max_message_bytes close the connection (1009)
+    hard_limit_factor: int = 2  # frames beyond factor * max_message_bytes close the connection (1009)
     max_batch: int = 8  # concurrent requests answered in one forward pass
+    # At most this many clients; more are refused at the handshake (HTTP 503). With one frame buffered per
+    # connection, the server holds at most max_connections * hard_limit_factor * max_message_bytes of input.
+    max_connections: int = 8
+    # A shared secret: clients must send "Authorization: Api-Key <token>" (what openpi's client sends for
+    # its api_key) or "Bearer <token>"; None accepts everyone (fine on loopback).
+    token: str | None = None
+
+
+def _non_finite(value: Any) -> bool:
+    return isinstance(value, np.ndarray) and value.dtype.kind == "f" and not np.all(np.isfinite(value))
 
 
 def _to_wire(out: Mapping[str, Any]) -> dict[str, Any]:
@@ -72,6 +85,7 @@ class PolicyServer:
         self.errors = 0
         self.batches = 0
         self._queue: asyncio.Queue | None = None
+        self._connections = 0
 
     def _infer(self, batch: list[dict[str, Any]]) -> tuple[list[dict[str, Any] | Exception], float]:
         """One reply (or the exception it raised) per observation, and the seconds the model took."""
@@ -109,6 +123,13 @@ class PolicyServer:
         await ws.send(f"error: {message}")
 
     async def handler(self, ws: ws_server.ServerConnection) -> None:
+        self._connections += 1
+        try:
+            await self._handle(ws)
+        finally:
+            self._connections -= 1
+
+    async def _handle(self, ws: ws_server.ServerConnection) -> None:
         loop = asyncio.get_running_loop()
         prev_total_ms: float | None = None
         try:
@@ -136,6 +157,10 @@ class PolicyServer:
                     log.error("policy failed: %s: %s", type(out).__name__, out)
                     await self._reply_error(ws, f"policy failed: {type(out).__name__}: {out}")
                     continue
+                bad = [k for k, v in out.items() if _non_finite(v)]
+                if bad:  # a broken model or an extreme input: never a "successful" NaN command
+                    await self._reply_error(ws, f"policy output {', '.join(bad)} is not finite")
+                    continue
                 timing = {"infer_ms": infer_s * 1e3}
                 if prev_total_ms is not None:
                     timing["prev_total_ms"] = prev_total_ms
@@ -151,10 +176,21 @@ class PolicyServer:
         except websockets.ConnectionClosed:
             log.info("client %s disconnected", ws.remote_address)
 
-    @staticmethod
-    def _health(connection: ws_server.ServerConnection, request: ws_server.Request):
+    def _admit(self, connection: ws_server.ServerConnection, request: ws_server.Request):
+        """The handshake: health checks, the shared token, the connection cap."""
         if request.path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self.cfg.token is not None:
+            auth = request.headers.get("Authorization", "")
+            scheme, _, given = auth.partition(" ")
+            if scheme not in ("Api-Key", "Bearer") or not hmac.compare_digest(given, self.cfg.token):
+                log.warning("refused %s: missing or wrong token", connection.remote_address)
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED, "a valid token is required\n")
+        if self._connections >= self.cfg.max_connections:
+            log.warning("refused %s: %d connections open", connection.remote_address, self._connections)
+            return connection.respond(
+                http.HTTPStatus.SERVICE_UNAVAILABLE, f"at most {self.cfg.max_connections} connections\n"
+            )
         return None
 
     @contextlib.asynccontextmanager
@@ -169,7 +205,8 @@ class PolicyServer:
                 self.cfg.port,
                 compression=None,
                 max_size=self.cfg.max_message_bytes * self.cfg.hard_limit_factor,
-                process_request=self._health,
+                max_queue=1,  # one frame buffered per connection (the default 16 let six clients hold 270 MB)
+                process_request=self._admit,
             ) as server:
                 yield server
         finally:
