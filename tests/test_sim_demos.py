@@ -141,3 +141,44 @@ def test_cli_view_and_replay(tmp_path):
         ["sim", "replay", str(tmp_path / "h"), "--episode", "0", "--out", str(tmp_path / "r.mp4")]
     ) in (0, None)
     assert (tmp_path / "r.mp4").stat().st_size > 0
+
+
+def test_a_killed_collection_resumes_to_the_dataset_an_uninterrupted_one_writes(tmp_path, monkeypatch):
+    """``sim collect`` killed after its second episode (before its record was updated), then ``--resume``:
+    the same episodes as one straight run; a stale temporary video is removed; other settings refused."""
+    from traj2action.data import Dataset, DatasetWriter
+    from traj2action.errors import RunError
+
+    straight = tmp_path / "straight"
+    collect("pwb", "robot", 3, straight, seed=0, image_size=16, progress=False)
+    real_save = DatasetWriter.save_episode
+    saves = []
+
+    def killed_after_second(self, *a, **k):
+        out = real_save(self, *a, **k)
+        saves.append(out)
+        if len(saves) == 2:
+            raise KeyboardInterrupt
+        return out
+
+    monkeypatch.setattr(DatasetWriter, "save_episode", killed_after_second)
+    killed = tmp_path / "killed"
+    with pytest.raises(KeyboardInterrupt):
+        collect("pwb", "robot", 3, killed, seed=0, image_size=16, progress=False)
+    monkeypatch.undo()
+    stale = next((killed / "videos").rglob("*.mp4")).parent / ".file-000.mp4.0badc0de.tmp.mp4"
+    stale.write_bytes(b"half an encode")
+    with pytest.raises(Exception, match="not empty"):
+        collect("pwb", "robot", 3, killed, seed=0, image_size=16, progress=False)
+    with pytest.raises(RunError, match="other settings"):
+        collect("pwb", "robot", 3, killed, seed=1, image_size=16, progress=False, resume=True)
+    summary = collect("pwb", "robot", 3, killed, seed=0, image_size=16, progress=False, resume=True)
+    assert summary["episodes"] == 3 and not stale.exists()
+    a, b = Dataset(straight), Dataset(killed)
+    assert a.num_episodes == b.num_episodes == 3
+    for key in (STATE, ACTION, TRAJECTORY_STATE):
+        np.testing.assert_array_equal(a.column(key), b.column(key))
+    assert (
+        collect("pwb", "robot", 3, killed, seed=0, image_size=16, progress=False, resume=True)["episodes"]
+        == 3
+    )

@@ -19,12 +19,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--task", required=True, choices=TASKS)
     c.add_argument("--embodiment", default="robot", choices=EMBODIMENTS)
     c.add_argument("--episodes", type=int, required=True)
-    c.add_argument("--out", type=Path, required=True, help="dataset folder (must not exist, or --overwrite)")
+    c.add_argument(
+        "--out", type=Path, required=True, help="dataset folder (must not exist, or --overwrite / --resume)"
+    )
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--image-size", type=int, default=96)
     c.add_argument("--fps", type=int, default=30)
     c.add_argument("--tray", choices=("yellow", "blue"), help="PTT only: always this target tray (zero-shot)")
-    c.add_argument("--overwrite", action="store_true")
+    c.add_argument("--overwrite", action="store_true", help="delete what --out holds and start again")
+    c.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue a killed or shorter collection of the same settings in --out (keeps its episodes)",
+    )
     c.set_defaults(func=_collect)
 
     v = s.add_parser("view", help="write a picture of every camera of a task")
@@ -55,6 +62,7 @@ def _collect(args: argparse.Namespace) -> int:
         fps=args.fps,
         tray=args.tray,
         overwrite=args.overwrite,
+        resume=args.resume,
     )
     print(json.dumps(summary))
     return 0

@@ -115,7 +115,10 @@ class DatasetWriter:
         if (root / L.INFO_PATH).exists() or (root.exists() and any(root.iterdir())):
             if not overwrite:
                 raise DatasetError(
-                    root, None, "folder exists and is not empty; use DatasetWriter.open to append"
+                    root,
+                    None,
+                    "folder exists and is not empty; append with DatasetWriter.open (`sim collect --resume`, "
+                    "`record robot`), or delete it with overwrite",
                 )
             shutil.rmtree(root)
         if not fps or fps <= 0:
@@ -188,6 +191,9 @@ class DatasetWriter:
                     ds.root / L.INFO_PATH, k, "appending to image (non-video) features is not supported"
                 )
         w._global_stats = ds.stats_json
+        for stale in ds.root.rglob(".*.tmp*"):  # temporary files of a writer that was killed mid-write
+            if stale.is_file():
+                stale.unlink()
         return w
 
     # ------------------------------------------------------------------ recording

@@ -9,7 +9,6 @@ Failed attempts are discarded and counted.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from traj2action.constants import (
     TRAJECTORY_STATE,
 )
 from traj2action.errors import RunError
+from traj2action.files import read_json, write_json_atomic
 from traj2action.geometry import pose_delta
 from traj2action.sim.env import SimEnv
 from traj2action.sim.experts import make_expert
@@ -34,6 +34,7 @@ from traj2action.sim.scene import STATIC_CAMERAS
 HUMAN_EXTRA_CAMERAS = ("top", "side_left", "side_right")
 KEYPOINTS_2D_PREFIX = "observation.hand.keypoints_2d."
 CAMERAS_META = "meta/cameras.json"
+COLLECTION_META = "meta/sim_collection.json"  # the settings and seeds used, for --resume
 # Modelled reset effort per episode (s): a fixed part (robot: drive the arm back with the SpaceMouse) and
 # a part per object the demonstration moved, which someone has to put back.
 # Bumped whenever the simulation records different demonstrations for the same seed; the experiment
@@ -151,58 +152,93 @@ def collect(
     max_attempts: int | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    resume: bool = False,
 ) -> dict:
     """Write ``episodes`` successful scripted demonstrations; returns a summary (counts, timing).
 
     ``tray`` restricts PTT to one target tray (the zero-shot experiment). At most ``max_attempts``
-    (default 3x episodes) are tried; failures are discarded and counted.
+    (default 3x episodes) are tried; failures are discarded and counted. ``resume`` continues a killed or
+    shorter collection of the same settings in ``out_dir`` where it stopped (``meta/sim_collection.json``
+    records the settings and the seeds used), giving the dataset an uninterrupted run would have written.
     """
     from traj2action.data import DatasetWriter
 
     out_dir = Path(out_dir)
+    settings = {
+        "sim_version": SIM_VERSION,
+        "task": task,
+        "embodiment": embodiment,
+        "seed": seed,
+        "image_size": image_size,
+        "fps": fps,
+        "tray": tray,
+    }
+    if resume and overwrite:
+        raise ValueError("--resume and --overwrite exclude each other")
     cameras = (*CAMERAS, *HUMAN_EXTRA_CAMERAS) if embodiment == "human" else CAMERAS
     env = SimEnv(
         task, embodiment=embodiment, image_size=image_size, control_hz=fps, render=True, cameras=cameras
     )
     if tray is not None and env.task.name != "ptt":
         raise ValueError(f"--tray only applies to ptt, not {task!r}")
-    writer = DatasetWriter.create(
-        out_dir,
-        fps=fps,
-        embodiment=embodiment,
-        features=_features(env, image_size),
-        robot_type="franka" if embodiment == "robot" else "human_hand",
-        overwrite=overwrite,
-    )
+    progress_path = out_dir / COLLECTION_META
+    start, skip = 0, 0
+    if resume and (out_dir / "meta" / "info.json").exists():
+        record = read_json(progress_path, "collection record") if progress_path.exists() else None
+        if record is None or record["settings"] != settings:
+            raise RunError(
+                f"{out_dir} holds a collection of other settings ({record and record['settings']}, now "
+                f"{settings}); --resume continues only the same command"
+            )
+        writer = DatasetWriter.open(out_dir)
+        # A kill between an episode's save and this record's update leaves episodes the record does not
+        # count: their seeds are simulated again and skipped, not written twice.
+        start, skip = record["attempts"], writer.num_episodes - record["episodes"]
+    else:
+        writer = DatasetWriter.create(
+            out_dir,
+            fps=fps,
+            embodiment=embodiment,
+            features=_features(env, image_size),
+            robot_type="franka" if embodiment == "robot" else "human_hand",
+            overwrite=overwrite,
+        )
     camera_params = env.camera_parameters()
     seeds = np.random.SeedSequence(seed).generate_state(max_attempts or 3 * episodes)
-    saved, failures, frames_total, t0 = 0, 0, 0, time.perf_counter()
-    bar = tqdm(total=episodes, desc=f"{task} {embodiment}", unit="demo", disable=not progress)
+    saved, failures, frames_total, t0 = writer.num_episodes, 0, 0, time.perf_counter()
+    bar = tqdm(total=episodes, initial=saved, desc=f"{task} {embodiment}", unit="demo", disable=not progress)
     try:
-        for s in seeds:
+        for attempt in range(start, len(seeds)):
             if saved >= episodes:
                 break
-            frames, grips, info = _run_episode(env, int(s), tray)
+            frames, grips, info = _run_episode(env, int(seeds[attempt]), tray)
             if not info["success"]:
                 failures += 1
                 bar.set_postfix(failed=failures)
                 continue
-            rows = _robot_rows(frames, grips) if embodiment == "robot" else _human_rows(frames, camera_params)
-            for row in rows:
-                writer.add_frame(row)
-            writer.save_episode(
-                task=env.task_text, collect_time_s=len(rows) / fps, reset_time_s=_reset_time(env, frames)
-            )
-            saved += 1
-            frames_total += len(rows)
-            bar.update(1)
+            if skip:
+                skip -= 1
+            else:
+                rows = (
+                    _robot_rows(frames, grips)
+                    if embodiment == "robot"
+                    else _human_rows(frames, camera_params)
+                )
+                for row in rows:
+                    writer.add_frame(row)
+                writer.save_episode(
+                    task=env.task_text, collect_time_s=len(rows) / fps, reset_time_s=_reset_time(env, frames)
+                )
+                saved += 1
+                frames_total += len(rows)
+                bar.update(1)
+            record = {"settings": settings, "episodes": saved, "attempts": attempt + 1}
+            write_json_atomic(progress_path, record)
     finally:
         bar.close()
         writer.close()
         env.close()
-    (out_dir / CAMERAS_META).write_text(
-        json.dumps({"convention": "opencv", "cameras": camera_params}, indent=1)
-    )
+    write_json_atomic(out_dir / CAMERAS_META, {"convention": "opencv", "cameras": camera_params})
     if saved < episodes:
         raise RunError(
             f"only {saved} of {episodes} {task} {embodiment} demos succeeded in {len(seeds)} attempts "
