@@ -459,3 +459,39 @@ def test_a_trajectory_time_lead_lets_the_plan_run_ahead():
     assert torch.isfinite(loss["trajectory_loss"])
     with pytest.raises(ConfigError, match="trajectory_time_lead"):
         _cfg("traj2action", "trajectory_time_lead=1").validate()
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        ("stats_nan", r"stats\.json: stats\['observation\.state'\]\['std'\] is not finite"),
+        ("stats_list", r"stats\.json: stats have no"),
+        ("stats_torn", r"stats\.json: normalisation stats is not valid JSON"),
+        ("depth_zero", r"config\.json: vlm\.depth must be >= 1"),
+        ("weights_nan", r"model\.safetensors: 1 tensors hold NaN or inf"),
+    ],
+)
+def test_a_damaged_checkpoint_is_refused_naming_its_file(tmp_path, damage, message):
+    from safetensors.torch import load_file, save_file
+
+    policy, _ = _policy()
+    save_pretrained(policy, tmp_path)
+    stats = json.loads((tmp_path / "stats.json").read_text())
+    meta = json.loads((tmp_path / "config.json").read_text())
+    if damage == "stats_nan":
+        stats[C.STATE]["std"][0] = float("nan")
+        (tmp_path / "stats.json").write_text(json.dumps(stats))
+    elif damage == "stats_list":
+        (tmp_path / "stats.json").write_text("[1, 2]")
+    elif damage == "stats_torn":
+        (tmp_path / "stats.json").write_text(json.dumps(stats)[:30])
+    elif damage == "depth_zero":
+        meta["model"]["vlm"]["depth"] = 0
+        (tmp_path / "config.json").write_text(json.dumps(meta))
+    else:
+        tensors = load_file(str(tmp_path / "model.safetensors"))
+        key = next(iter(tensors))
+        tensors[key] = torch.full_like(tensors[key], float("nan"))
+        save_file(tensors, str(tmp_path / "model.safetensors"), metadata={"format": "traj2action"})
+    with pytest.raises(CheckpointError, match=message):
+        load_pretrained(tmp_path)

@@ -15,9 +15,9 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from traj2action.config import ConfigError, diff, from_dict, to_dict
-from traj2action.files import atomic_write
+from traj2action.files import FileFormatError, atomic_write, read_json
 from traj2action.model.config import ModelConfig
-from traj2action.model.policy import Traj2ActionPolicy
+from traj2action.model.policy import InputError, Traj2ActionPolicy
 from traj2action.model.tokenizer import TOKENIZER_DIR
 
 FORMAT = "traj2action-policy"
@@ -62,7 +62,7 @@ def read_config(directory: str | Path) -> ModelConfig:
             f"{path}: format_version {meta['format_version']} is newer than {FORMAT_VERSION}"
         )
     try:
-        return from_dict(ModelConfig, meta["model"])
+        return from_dict(ModelConfig, meta["model"]).validate()
     except ConfigError as e:
         raise CheckpointError(f"{path}: {e}") from e
 
@@ -84,7 +84,10 @@ def load_pretrained(
     stats_path = root / STATS
     if not stats_path.is_file():
         raise CheckpointError(f"{stats_path} not found: a checkpoint carries its normalisation stats")
-    stats = json.loads(stats_path.read_text())
+    try:
+        stats = read_json(stats_path, "normalisation stats")
+    except FileFormatError as e:
+        raise CheckpointError(str(e)) from None
     weights = root / WEIGHTS
     if not weights.is_file():
         raise CheckpointError(f"{weights} not found")
@@ -92,7 +95,13 @@ def load_pretrained(
         state = load_file(str(weights), device=map_location)
     except Exception as e:  # safetensors raises its own error types for truncated/corrupt files
         raise CheckpointError(f"{weights} cannot be read ({e})") from e
-    policy = Traj2ActionPolicy(cfg, stats)
+    bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:  # a model that can only answer NaN; never served or evaluated
+        raise CheckpointError(f"{weights}: {len(bad)} tensors hold NaN or inf (first: {bad[0]})")
+    try:
+        policy = Traj2ActionPolicy(cfg, stats)
+    except InputError as e:  # stats of the wrong shape, non-finite, or not a mapping
+        raise CheckpointError(f"{stats_path}: {e}") from None
     load_state_strict(policy, state, source=str(weights))
     return policy.to(map_location)
 
