@@ -112,3 +112,44 @@ def test_serve_cli_names_a_folder_without_a_checkpoint(tmp_path):
     from traj2action.cli.main import main
 
     assert main(["serve", "--checkpoint", str(tmp_path), "--port", "0"]) == 2
+
+
+def test_an_rtc_request_over_the_network_holds_the_committed_steps_and_a_plain_one_does_not(checkpoint):
+    """The control loop's rtc keys travel as observation keys; the served model guides its chunk with
+    them (committed steps within 5% of the previous chunk's range), and plain requests sample as before."""
+    path, cfg = checkpoint
+    fn, meta, spec = load_policy_fn(path, InferenceConfig(seed=0))
+    server = PolicyServer(fn, meta, spec, ServerConfig(host="127.0.0.1", port=0))
+    with BackgroundServer(server) as port, PolicyClient(f"127.0.0.1:{port}") as client:
+        first = client.infer(obs_for(cfg))
+        s, d = 3, 2
+        prev = first["action"][s:]
+        request = {
+            **obs_for(cfg),
+            C.RTC_ACTION_PREFIX: prev,
+            C.RTC_TRAJECTORY_PREFIX: first["trajectory"][s:],
+            C.RTC_DELAY: d,
+        }
+        guided = client.infer(request)["action"]
+        plain = client.infer(obs_for(cfg))["action"]
+        span = float(prev.max() - prev.min())
+        assert np.abs(guided[:d] - prev[:d]).max() < 0.05 * span
+        np.testing.assert_allclose(plain, first["action"], rtol=1e-5, atol=1e-6)  # same seed, no prefix
+        with pytest.raises(ServerError, match=r"rtc\.action_prefix must be finite"):
+            client.infer({**request, C.RTC_DELAY: 99})
+        robot = KinematicRobot(KinematicRobotConfig(image_size=32))
+
+        def remote(obs):
+            return client.infer({**obs, C.ENVIRONMENT_STATE: np.zeros(cfg.environment_state_dim, np.float32)})
+
+        rec = L.run_episode(
+            robot,
+            remote,
+            execute_steps=3,
+            max_steps=9,
+            realtime=False,
+            mode="rtc",
+            inference_delay_steps=1,
+            task="t",
+        )
+    assert len(rec.chunks) >= 2 and rec.stop_reason in (L.MAX_STEPS, L.UNSAFE_ACTION)

@@ -20,6 +20,12 @@ ACTION_IS_PAD = "action_is_pad"
 TRAJECTORY_IS_PAD = "trajectory_is_pad"
 HAS_ACTION = "has_action"
 TASK = "task"
+# Real-time chunking: what a request carries about the previous chunk (ours; a stock openpi server ignores
+# them). The previous chunk from the new chunk's first step on, (L, 7) and its plan (L, 3), and the number
+# of its first steps already committed (they execute while the new chunk is computed).
+RTC_ACTION_PREFIX = "rtc.action_prefix"
+RTC_TRAJECTORY_PREFIX = "rtc.trajectory_prefix"
+RTC_DELAY = "rtc.delay"
 # The prompt as token ids and their mask (LeRobot's names), added by ``Traj2ActionPolicy.with_tokens``.
 LANGUAGE_TOKENS = "observation.language.tokens"
 LANGUAGE_MASK = "observation.language.attention_mask"

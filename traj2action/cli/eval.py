@@ -30,6 +30,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", type=Path, help="output folder (default: CHECKPOINT/eval_TASK)")
     p.add_argument("--execute-steps", type=int, default=10, help="actions executed per predicted chunk")
+    p.add_argument(
+        "--mode",
+        choices=("sync", "async", "rtc"),
+        default="sync",
+        help="sync: hold while the policy thinks; async: keep executing; rtc: async + guided seams",
+    )
+    p.add_argument(
+        "--inference-delay-ms",
+        type=float,
+        default=0.0,
+        help="simulated inference time: the simulation advances while the policy thinks",
+    )
     p.add_argument("--max-steps", type=int, help="actions per trial (default: the task's time limit)")
     p.add_argument("--videos", type=int, default=3, help="trials recorded as mp4")
     p.add_argument("--seed", type=int, default=0)
@@ -46,6 +58,8 @@ def _run(args: argparse.Namespace) -> int:
         split=args.split,
         control_hz=args.control_hz,
         execute_steps=args.execute_steps,
+        mode=args.mode,
+        inference_delay_ms=args.inference_delay_ms,
         max_steps=args.max_steps,
         seed=args.seed,
         videos=args.videos,

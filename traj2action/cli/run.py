@@ -29,6 +29,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--first-config", type=int, default=0, help="sim: first evaluation configuration index")
     p.add_argument("--execute-steps", type=int, default=10)
+    p.add_argument(
+        "--mode",
+        choices=("sync", "async", "rtc"),
+        default="sync",
+        help="sync: hold while the policy thinks; async: keep executing; rtc: async + guided seams",
+    )
     p.add_argument("--max-steps", type=int, default=600)
     p.add_argument("--policy-timeout", type=float, default=1.0, help="s before the robot holds still")
     p.add_argument(
@@ -85,6 +91,7 @@ def _run(args: argparse.Namespace) -> int:
     loop = LoopConfig(
         control_hz=hz,
         execute_steps=args.execute_steps,
+        mode=args.mode,
         max_steps=args.max_steps,
         realtime=realtime,
         policy_timeout_s=args.policy_timeout,

@@ -6,6 +6,7 @@ success / waypoints. Trials are seeded by their index, so re-running an evaluati
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -38,6 +39,10 @@ class EvalConfig:
     # pose, which the scripted demonstrations never start from.
     start: Literal["random", "home"] = "random"
     execute_steps: int = 10  # actions executed from each predicted chunk
+    mode: str = "sync"  # the control loop's execution mode: sync, async or rtc (robot.control_loop)
+    # Simulated inference delay: the simulation advances this long (rounded up to control periods) while the
+    # policy thinks, and the policy sees the observation from when it started.
+    inference_delay_ms: float = 0.0
     max_steps: int | None = None  # actions per trial; None: the task's time limit at control_hz
     control_hz: float | None = None  # None: the rate the checkpoint was trained at (its model.control_hz)
     seed: int = 0  # trial k samples its flow-matching noise from seed + k
@@ -109,7 +114,15 @@ def run_trials(
         )
     # Not paced (realtime=False): the simulated robot steps at the rate it was built with.
     rate = {"control_hz": cfg.control_hz} if cfg.control_hz else {}
-    loop = LoopConfig(execute_steps=cfg.execute_steps, max_steps=cfg.max_steps, realtime=False, **rate)
+    hz = cfg.control_hz or LoopConfig().control_hz
+    loop = LoopConfig(
+        execute_steps=cfg.execute_steps,
+        max_steps=cfg.max_steps,
+        realtime=False,
+        mode=cfg.mode,
+        inference_delay_steps=math.ceil(cfg.inference_delay_ms / 1000 * hz - 1e-9),
+        **rate,
+    )
     indices = trial_indices(cfg)
     reset_options = reset_options or (lambda k: sim_reset_options(k, cfg.start, cfg.split))
     rows, records, videos = [], [], {}

@@ -20,6 +20,7 @@ from traj2action.model.backbone import StackedExperts, mot_forward, stack_expert
 from traj2action.model.config import ModelConfig
 from traj2action.model.layers import GemmaStack, RMSNorm, SiglipVision, sinusoidal_time_embedding
 from traj2action.model.masks import S_TRAJ, A, P, S, T, attention_mask, block_table, positions
+from traj2action.model.rtc import ChunkPrefix, guided_velocities, prefix_weights
 from traj2action.model.tokenizer import Tokenizer, build_tokenizer, tokenize
 
 # Normalisation divides by max(std, STD_FLOOR). Features are in SI units (m, rad, m or rad per step); a
@@ -367,12 +368,14 @@ class Traj2ActionPolicy(nn.Module):
         num_steps: int | None = None,
         autocast_dtype: torch.dtype | None = None,
         use_cache: bool = True,
+        prefix: ChunkPrefix | None = None,
     ) -> dict[str, Tensor]:
         """Denoise both chunks together in ``num_steps`` Euler steps from t = 1 to 0.
 
         The prefix runs once and its keys/values are reused (``use_cache=False`` recomputes it every step,
         for testing). ``noise`` ({"action": (B, H, max_action_dim), "trajectory": (B, H, max_traj_dim)})
-        makes the result deterministic. Returns unnormalised ``action`` (B, H, 7) and ``trajectory``
+        makes the result deterministic. ``prefix`` guides both chunks towards the previous chunk
+        (real-time chunking, ``model.rtc``). Returns unnormalised ``action`` (B, H, 7) and ``trajectory``
         (B, H, 3); ``baseline`` and ``naive_cotrain`` return no trajectory.
         """
         cfg, dev = self.cfg, self._device()
@@ -387,11 +390,31 @@ class Traj2ActionPolicy(nn.Module):
         with ctx:
             b = _batch_size(observation)
             x_act, x_traj = self._initial_noise(noise, b, dev)
-            step = self.velocity if not use_cache else self._cached_velocity(observation)
+            guide = self._guidance(prefix, b, dev) if prefix is not None else None
+            if guide is None:
+                step = self.velocity if not use_cache else self._cached_velocity(observation)
+            else:  # vector-Jacobian products need the differentiable forward (the prefix cached all the same)
+                step = (
+                    self.velocity
+                    if not use_cache
+                    else self._cached_velocity(observation, differentiable=True)
+                )
             dt = -1.0 / steps
             for k in range(steps):
                 t = torch.full((b,), 1.0 + k * dt, device=dev)
-                v_act, v_traj = step(observation, x_act, x_traj, t)
+                if guide is None:
+                    v_act, v_traj = step(observation, x_act, x_traj, t)
+                else:
+                    targets, weights = guide
+                    times = [t, self.trajectory_time(t)]
+                    v_act, v_traj = guided_velocities(
+                        lambda xa, xt, t=t: step(observation, xa, xt, t),
+                        [x_act, x_traj],
+                        times,
+                        targets,
+                        weights,
+                        prefix.max_guidance,
+                    )
                 x_act = x_act + dt * v_act
                 if x_traj is not None:
                     x_traj = x_traj + self._trajectory_step(t, dt) * v_traj
@@ -400,11 +423,46 @@ class Traj2ActionPolicy(nn.Module):
             out["trajectory"] = self._unnorm(C.TRAJECTORY, x_traj[..., : cfg.trajectory_dim])
         return out
 
-    def _cached_velocity(self, observation: Mapping):
+    def _guidance(self, prefix: ChunkPrefix, b: int, dev) -> tuple[list, list] | None:
+        """Normalised, padded targets and (B, H, D) weights for both chunks; None if nothing is guided."""
+        cfg, h = self.cfg, self.cfg.chunk
+        act = torch.as_tensor(prefix.action, dtype=torch.float32, device=dev)
+        if act.ndim != 3 or act.shape[0] != b or act.shape[2] != cfg.action_dim or act.shape[1] > h:
+            raise InputError(
+                f"prefix action must be (B={b}, L <= {h}, {cfg.action_dim}), got {tuple(act.shape)}"
+            )
+        overlap = act.shape[1]
+        if overlap == 0:
+            return None
+        w = prefix_weights(h, overlap, prefix.delay).to(dev)[None, :, None]  # (1, H, 1)
+
+        def target(key: str, x: Tensor, dim: int, max_dim: int) -> tuple[Tensor, Tensor]:
+            y = torch.zeros(b, h, max_dim, device=dev)
+            y[:, :overlap, :dim] = self._norm(key, x)
+            real = torch.zeros(1, 1, max_dim, device=dev)
+            real[..., :dim] = 1.0  # padded dims are not guided
+            return y, (w * real).expand(b, h, max_dim)
+
+        y_act, w_act = target(C.ACTION, act, cfg.action_dim, cfg.max_action_dim)
+        targets, weights = [y_act, None], [w_act, None]
+        if cfg.has_trajectory_expert and prefix.trajectory is not None:
+            traj = torch.as_tensor(prefix.trajectory, dtype=torch.float32, device=dev)
+            if tuple(traj.shape) != (b, overlap, cfg.trajectory_dim):
+                raise InputError(
+                    f"prefix trajectory must be (B={b}, L={overlap}, {cfg.trajectory_dim}), got {tuple(traj.shape)}"
+                )
+            targets[1], weights[1] = target(C.TRAJECTORY, traj, cfg.trajectory_dim, cfg.max_trajectory_dim)
+        elif cfg.has_trajectory_expert:  # a plan without its previous points is left free
+            targets[1] = torch.zeros(b, h, cfg.max_trajectory_dim, device=dev)
+            weights[1] = torch.zeros_like(targets[1])
+        return targets, weights
+
+    def _cached_velocity(self, observation: Mapping, differentiable: bool = False):
         """Run the prefix once; return a ``velocity``-like step over the expert blocks only.
 
         The step attends the prefix's cached keys/values and runs the expert blocks (each 1 + H tokens)
-        stacked for norms and residuals, with one prepared matmul per projection and expert.
+        stacked for norms and residuals, with one prepared matmul per projection and expert; with
+        ``differentiable`` through the expert stacks' own modules instead (autograd for guidance).
         """
         state, traj_state = self._states(observation)
         prefix, prefix_valid = self.embed_prefix(observation)
@@ -414,13 +472,18 @@ class Traj2ActionPolicy(nn.Module):
         _, cache = mot_forward([self.vlm], [prefix], mask[:, :lp, :lp], pos[:, :lp], return_cache=True)
         dev = prefix.device
         dtype = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else prefix.dtype
-        experts = self._stacked_experts(dtype)
+        experts = None if differentiable else self._stacked_experts(dtype)
 
         def step(
             _obs: Mapping, x_act: Tensor, x_traj: Tensor | None, t: Tensor
         ) -> tuple[Tensor, Tensor | None]:
-            suffix = torch.stack(self._suffix(state, traj_state, x_act, x_traj, t))  # (k, B, 1 + H, W)
-            out = stacked_forward(experts, self.cfg.expert, suffix, mask[:, lp:], pos[:, lp:], cache)
+            blocks = self._suffix(state, traj_state, x_act, x_traj, t)  # each (B, 1 + H, W)
+            if differentiable:
+                out, _ = mot_forward(self._stacks()[1:], blocks, mask[:, lp:], pos[:, lp:], past=cache)
+                return self._velocities(out)
+            out = stacked_forward(
+                experts, self.cfg.expert, torch.stack(blocks), mask[:, lp:], pos[:, lp:], cache
+            )
             return self._velocities(list(out))
 
         return step

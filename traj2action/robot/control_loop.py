@@ -4,6 +4,20 @@ observe -> predict a chunk -> execute its first ``execute_steps`` actions at ``c
 commands are asynchronous in the backends; the gripper goes through hysteresis) -> repeat until the
 episode is done, stopped, unsafe, or ``max_steps`` actions were sent. In simulation ``realtime=False``
 drops the wall-clock pacing and the robot renders only when a new chunk is predicted.
+
+Execution modes (``LoopConfig.mode``; docs/deployment.md):
+
+- ``sync``: the robot holds still while the policy thinks (the paper's Algorithm 2).
+- ``async``: after ``execute_steps`` actions of a chunk the next inference starts and the current chunk
+  keeps running while it does; the new chunk takes over at the step where it arrives (the ``d`` steps of
+  inference delay are skipped), so the robot never idles while the current chunk has actions left.
+- ``rtc``: ``async``, and the new chunk is sampled guided to agree with the current one over their overlap,
+  exactly on the ``d`` actions already committed (real-time chunking, ``model.rtc``); the observation
+  carries the previous chunk as ``C.RTC_ACTION_PREFIX`` / ``C.RTC_TRAJECTORY_PREFIX`` and the delay
+  as ``C.RTC_DELAY``, which a policy that does not know them ignores.
+
+Without pacing (simulation), ``inference_delay_steps`` simulates the delay: the world advances that many
+control periods while the policy thinks, and the policy sees the observation from when it started.
 """
 
 from __future__ import annotations
@@ -42,10 +56,16 @@ CAMERA_ERROR = "camera_error"
 _HOLD_AFTER = (STOPPED, UNSAFE_ACTION, POLICY_TIMEOUT, POLICY_ERROR, CAMERA_ERROR)
 
 
+MODES = ("sync", "async", "rtc")
+
+
 @frozen
 class LoopConfig:
     control_hz: float = 30.0
-    execute_steps: int = 10  # actions executed open-loop from each predicted chunk
+    execute_steps: int = 10  # actions executed from each chunk before the next inference starts
+    mode: str = "sync"  # sync, async or rtc (module doc)
+    # Simulated inference delay in control periods (realtime=False only; paced loops measure the real one).
+    inference_delay_steps: int = 0
     max_steps: int = 600  # actions sent (hold steps included) before the episode is cut
     realtime: bool = True  # pace at control_hz; False for simulation (steps as fast as it can)
     # Realtime only (simulated time simply waits for the policy): past policy_timeout_s the robot holds
@@ -90,10 +110,24 @@ class EpisodeRecord:
     def success(self) -> bool:
         return bool(self.info.get("success", False))
 
+    def jumps(self) -> tuple[float | None, float | None]:
+        """Largest change of the sent translation (m per step) between consecutive steps at a seam (a new
+        chunk's first executed action after another chunk's) and within a chunk; None where there is none."""
+        if len(self.sent) < 2:
+            return None, None
+        chunk = [s["chunk"] for s in self.steps]
+        delta = np.linalg.norm(np.diff(self.sent[:, :3], axis=0), axis=1)
+        seam = [d for d, a, b in zip(delta, chunk, chunk[1:], strict=False) if None not in (a, b) and a != b]
+        within = [d for d, a, b in zip(delta, chunk, chunk[1:], strict=False) if a is not None and a == b]
+        return (float(max(seam)) if seam else None), (float(max(within)) if within else None)
+
     def summary(self) -> dict[str, Any]:
         """JSON-ready digest for logs and reports."""
         latencies = [c.latency_s for c in self.chunks]
+        seam, within = self.jumps()
         return {
+            "seam_jump_m": seam,
+            "within_chunk_jump_m": within,
             "stop_reason": self.stop_reason,
             "success": self.success,
             "waypoints": self.info.get("waypoints"),
@@ -246,20 +280,98 @@ class _Episode:
         obs = self.observe(render=True)
         self.states.append(np.asarray(obs[C.STATE], dtype=np.float64))
         self.next_tick = time.monotonic()
+        if self.cfg.mode == "sync":
+            self._run_sync(obs)
+        self._run_overlapped(obs)
+
+    def _new_chunk(self, out: Mapping[str, Any], state: np.ndarray, t0: float) -> tuple[int, np.ndarray]:
+        action, traj = _check_chunk(out)
+        self.chunks.append(Chunk(len(self.sent), state, action, traj, time.monotonic() - t0))
+        return len(self.chunks) - 1, action
+
+    def _run_sync(self, obs: dict[str, Any]) -> None:
         while True:
             if self.stop.is_set():
                 raise _Stop(STOPPED)
             if len(self.sent) >= self.cfg.max_steps:
                 raise _Stop(MAX_STEPS)
-            t0 = time.monotonic()
+            t0, state = time.monotonic(), self.states[-1]
             out = self.predict(obs)
-            action, traj = _check_chunk(out)
-            index = len(self.chunks)
-            self.chunks.append(Chunk(len(self.sent), self.states[-1], action, traj, time.monotonic() - t0))
+            for _ in range(self.cfg.inference_delay_steps if not self.cfg.realtime else 0):
+                self.send(self.hold_action(), hold=True, chunk=None)  # the robot waits while it thinks
+            index, action = self._new_chunk(out, state, t0)
             self.next_tick = max(self.next_tick, time.monotonic())
             for a in action[: self.cfg.execute_steps]:
                 self.send(a, hold=False, chunk=index)
             obs = self.observe(render=True)
+
+    def _run_overlapped(self, obs: dict[str, Any]) -> None:
+        """async / rtc: inference of the next chunk overlaps the execution of the current one."""
+        s = self.cfg.execute_steps
+        index, action, k = None, np.zeros((0, C.ACTION_DIM)), 0
+        while True:
+            if self.stop.is_set():
+                raise _Stop(STOPPED)
+            if len(self.sent) >= self.cfg.max_steps:
+                raise _Stop(MAX_STEPS)
+            while k < min(s, len(action)):
+                self.send(action[k], hold=False, chunk=index)
+                k += 1
+            if index is not None:
+                obs = self.observe(render=True)
+            running = action[k:]  # what the current chunk still holds: executed while the policy thinks
+            if self.cfg.mode == "rtc" and index is not None:
+                obs = {
+                    **obs,
+                    C.RTC_ACTION_PREFIX: running,
+                    C.RTC_DELAY: min(self._expected_delay(), len(running)),
+                }
+                if self.chunks[index].trajectory is not None:
+                    obs[C.RTC_TRAJECTORY_PREFIX] = self.chunks[index].trajectory[k:]
+            t0, state = time.monotonic(), self.states[-1]
+            out, d = self._predict_while(obs, running, index)
+            index, action = self._new_chunk(out, state, t0)
+            k = min(d, len(action))  # the steps that passed while it was computed
+
+    def _expected_delay(self) -> int:
+        """Control periods the next inference will take: the simulated delay, or the last measured one."""
+        if not self.cfg.realtime:
+            return self.cfg.inference_delay_steps
+        last = self.chunks[-1].latency_s if self.chunks else 0.0
+        return int(np.ceil(last / self.period))
+
+    def _predict_while(
+        self, obs: dict[str, Any], running: np.ndarray, index: int | None
+    ) -> tuple[Mapping[str, Any], int]:
+        """The policy's answer for ``obs`` and the control periods it took, during which ``running``'s
+        actions were sent one per period (holding still once they ran out)."""
+
+        def send_next(n: int) -> None:
+            if n < len(running):
+                self.send(running[n], hold=False, chunk=index)
+            else:
+                self.send(self.hold_action(), hold=True, chunk=None)
+
+        if not self.cfg.realtime:
+            out = self.predict(obs)
+            for n in range(self.cfg.inference_delay_steps):
+                send_next(n)
+            return out, self.cfg.inference_delay_steps
+        if self.pool is None:
+            self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy")
+        future = self.pool.submit(self.policy_fn, obs)
+        start, n = time.monotonic(), 0
+        while not future.done():
+            giveup = self.cfg.policy_giveup_s
+            if giveup is not None and time.monotonic() - start >= giveup:
+                future.cancel()
+                raise _Stop(POLICY_TIMEOUT, f"policy gave no answer within {giveup} s")
+            send_next(n)  # paced: one action per control period
+            n += 1
+        try:
+            return future.result(), n
+        except Exception as e:
+            raise _Stop(POLICY_ERROR, f"{type(e).__name__}: {e}") from e
 
     def finish(self, reason: str) -> None:
         """Leave the robot still after an abnormal stop (best effort: it may be the robot that failed)."""
@@ -289,6 +401,8 @@ def run_episode(
     cfg = dataclasses.replace(config or LoopConfig(), **overrides)
     if cfg.execute_steps < 1 or cfg.max_steps < 1 or cfg.control_hz <= 0:
         raise ValueError(f"execute_steps, max_steps and control_hz must be positive, got {cfg}")
+    if cfg.mode not in MODES or cfg.inference_delay_steps < 0:
+        raise ValueError(f"mode must be one of {MODES} and inference_delay_steps >= 0, got {cfg}")
     episode = _Episode(robot, policy_fn, cfg, task, stop)
     start = time.monotonic()
     try:

@@ -96,26 +96,59 @@ class ModelPolicy:
         }
 
     def batch(self, raws: list[dict[str, Any]]) -> list[dict[str, np.ndarray]]:
-        """B raw observations -> B replies, in one ``policy.sample`` call (same noise for every row)."""
+        """B raw observations -> B replies, in one ``policy.sample`` call (same noise for every row).
+        Real-time-chunking requests (``rtc.*`` keys, each with its own prefix) are answered one by one."""
         import torch
 
         from traj2action.data.transforms import prepare_observation
 
+        if len(raws) > 1 and any(C.RTC_ACTION_PREFIX in r for r in raws):
+            return [self.batch([r])[0] for r in raws]
         samples = [prepare_observation(r, self.mcfg.vision.image_size, self.cameras) for r in raws]
         batch: dict[str, Any] = {
             k: torch.as_tensor(np.stack([np.asarray(s[k]) for s in samples])).to(self.cfg.device)
             for k in self.keys
         }
         batch[C.TASK] = [str(s.get(C.TASK, "")) for s in samples]
-        with torch.inference_mode():
+        prefix = chunk_prefix(raws[0]) if len(raws) == 1 else None
+        # Guidance differentiates through the model: no_grad, not inference_mode, lets it re-enable autograd.
+        with torch.no_grad() if prefix is not None else torch.inference_mode():
             out = self.policy.sample(
-                batch, noise=self._noise(len(raws)), num_steps=self.cfg.num_steps, autocast_dtype=self.dtype
+                batch,
+                noise=self._noise(len(raws)),
+                num_steps=self.cfg.num_steps,
+                autocast_dtype=self.dtype,
+                prefix=prefix,
             )
         arrays = {k: v.float().cpu().numpy() for k, v in out.items()}
         return [{k: v[i] for k, v in arrays.items()} for i in range(len(raws))]
 
     def __call__(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
         return self.batch([raw])[0]
+
+
+def chunk_prefix(raw: dict[str, Any]):
+    """The real-time-chunking guidance a request carries (``rtc.*`` keys), or None."""
+    import torch
+
+    from traj2action.model.rtc import ChunkPrefix
+
+    if C.RTC_ACTION_PREFIX not in raw:
+        return None
+    try:
+        action = np.asarray(raw[C.RTC_ACTION_PREFIX], np.float32)
+        traj = raw.get(C.RTC_TRAJECTORY_PREFIX)
+        traj = None if traj is None else np.asarray(traj, np.float32)
+        delay = int(raw.get(C.RTC_DELAY, 0))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"bad real-time-chunking keys: {e}") from None
+    if action.ndim != 2 or not 0 <= delay <= len(action) or not np.all(np.isfinite(action)):
+        raise ValueError(f"{C.RTC_ACTION_PREFIX} must be finite (L, 7) with 0 <= {C.RTC_DELAY} <= L")
+    return ChunkPrefix(
+        action=torch.from_numpy(action)[None],
+        trajectory=None if traj is None else torch.from_numpy(traj)[None],
+        delay=delay,
+    )
 
 
 def load_policy_fn(checkpoint: str | Path, cfg: InferenceConfig | None = None):
