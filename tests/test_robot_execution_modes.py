@@ -208,3 +208,24 @@ def test_bad_prefixes_are_refused():
         policy.sample(obs, prefix=ChunkPrefix(action=torch.zeros(2, cfg.chunk + 1, 7)))
     with pytest.raises(InputError, match="prefix trajectory"):
         policy.sample(obs, prefix=ChunkPrefix(torch.zeros(2, 3, 7), torch.zeros(2, 2, 3), delay=1))
+
+
+def test_seams_and_idle_steps_are_measured():
+    sync = L.run_episode(
+        KinematicRobot(),
+        numbered_policy([]),
+        execute_steps=4,
+        max_steps=18,
+        realtime=False,
+        inference_delay_steps=2,
+    )
+    summary = sync.summary()
+    assert summary["hold_steps_after_start"] == 4  # two boundaries after the first chunk, 2 steps each
+    assert summary["seam_jump_m"] == pytest.approx(0.003, abs=1e-9)  # from holding still to chunk 2's 3 mm
+    assert summary["within_chunk_jump_m"] == pytest.approx(0.0, abs=1e-9)
+    rtc = L.run_episode(
+        KinematicRobot(), numbered_policy([]), execute_steps=4, max_steps=18, realtime=False, mode="rtc",
+        inference_delay_steps=2,
+    )  # fmt: skip
+    assert rtc.summary()["hold_steps_after_start"] == 0
+    assert rtc.summary()["seam_jump_m"] == pytest.approx(0.001, abs=1e-9)  # chunk n moves (n + 1) mm a step

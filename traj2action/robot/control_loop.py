@@ -111,21 +111,29 @@ class EpisodeRecord:
         return bool(self.info.get("success", False))
 
     def jumps(self) -> tuple[float | None, float | None]:
-        """Largest change of the sent translation (m per step) between consecutive steps at a seam (a new
-        chunk's first executed action after another chunk's) and within a chunk; None where there is none."""
+        """Largest change of the sent translation (m per step) between consecutive steps at a seam (the
+        source changes: another chunk, or holding still while the policy thinks, or back) and within one
+        chunk; None where there is none."""
         if len(self.sent) < 2:
             return None, None
         chunk = [s["chunk"] for s in self.steps]
         delta = np.linalg.norm(np.diff(self.sent[:, :3], axis=0), axis=1)
-        seam = [d for d, a, b in zip(delta, chunk, chunk[1:], strict=False) if None not in (a, b) and a != b]
-        within = [d for d, a, b in zip(delta, chunk, chunk[1:], strict=False) if a is not None and a == b]
+        pairs = list(zip(delta, chunk, chunk[1:], strict=False))
+        seam = [d for d, a, b in pairs if a != b]
+        within = [d for d, a, b in pairs if a is not None and a == b]
         return (float(max(seam)) if seam else None), (float(max(within)) if within else None)
+
+    def idle_after_start(self) -> int:
+        """Steps held still after the first action was executed (the first inference always waits)."""
+        holds = [bool(s["hold"]) for s in self.steps]
+        return sum(holds[holds.index(False) :]) if False in holds else len(holds)
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready digest for logs and reports."""
         latencies = [c.latency_s for c in self.chunks]
         seam, within = self.jumps()
         return {
+            "hold_steps_after_start": self.idle_after_start(),
             "seam_jump_m": seam,
             "within_chunk_jump_m": within,
             "stop_reason": self.stop_reason,
