@@ -38,27 +38,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run)
 
 
-def build_config(args: argparse.Namespace):
-    from traj2action.config import override
-    from traj2action.train.config import TRAIN_PRESETS, with_data_clock, with_variant
-
-    cfg = TRAIN_PRESETS[args.preset]
-    if args.variant:
-        cfg = with_variant(cfg, args.variant)
-    extra = [f"steps={args.steps}"] if args.steps is not None else []
-    extra += [f"seed={args.seed}"] if args.seed is not None else []
-    return with_data_clock(override(cfg, [*args.overrides, *extra])).validate()
-
-
 def _run(args: argparse.Namespace) -> int:
     import json
 
-    from traj2action.train.data import build_training_data, fit_environment_state_dim
+    from traj2action.train.data import build_training_data, training_config
     from traj2action.train.trainer import train
 
-    cfg = build_config(args)
-    if not any(o.startswith("model.environment_state_dim=") for o in args.overrides):
-        cfg = fit_environment_state_dim(cfg, [p for p in args.robot if (p / "meta/info.json").is_file()])
+    cfg = training_config(args.preset, args.robot, args.variant, args.overrides, args.steps, args.seed)
     data = build_training_data(cfg, args.robot, args.human)
     s = data.summary
     print(

@@ -117,12 +117,10 @@ def train_command(spec: RunSpec, robot: Sequence[Path], human: Sequence[Path], o
 
 def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bool = True) -> Path:
     """Train the run (or resume it, or skip it if finished); returns its run directory."""
-    import argparse
     import shlex
 
-    from traj2action.cli.train import build_config
     from traj2action.sim.collection import SIM_VERSION
-    from traj2action.train.data import build_training_data, fit_environment_state_dim
+    from traj2action.train.data import build_training_data, training_config
     from traj2action.train.trainer import train
 
     robot = [ensure_dataset(data_root, d, progress) for d in spec.robot]
@@ -147,14 +145,7 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
                     "move it away or pass another --out"
                 )
             return out
-    args = argparse.Namespace(
-        preset=spec.preset,
-        variant=spec.variant,
-        steps=spec.steps,
-        seed=spec.seed,
-        overrides=list(spec.overrides),
-    )
-    cfg = fit_environment_state_dim(build_config(args), robot)
+    cfg = training_config(spec.preset, robot, spec.variant, spec.overrides, spec.steps, spec.seed)
     data = build_training_data(cfg, robot, human)
     train(cfg, out, data, command=shlex.join(cmd), progress=progress)
     marker.write_text(json.dumps({"sim_version": SIM_VERSION}) + "\n")

@@ -118,6 +118,32 @@ def fit_environment_state_dim(cfg: TrainConfig, robot: Sequence[str | Path]) -> 
     return dataclasses.replace(cfg, model=model)
 
 
+def training_config(
+    preset: str,
+    robot: Sequence[str | Path] = (),
+    variant: str | None = None,
+    overrides: Sequence[str] = (),
+    steps: int | None = None,
+    seed: int | None = None,
+) -> TrainConfig:
+    """The one way a run's config is made (``traj2action train`` and the experiment pipeline): the preset,
+    the variant, the ``field=value`` overrides, steps and seed, the data clock, and the environment-state
+    size from the robot datasets unless an override sets it."""
+    from traj2action.config import override
+
+    from .config import TRAIN_PRESETS, with_data_clock, with_variant
+
+    cfg = TRAIN_PRESETS[preset]
+    if variant:
+        cfg = with_variant(cfg, variant)
+    extra = [f"steps={steps}"] if steps is not None else []
+    extra += [f"seed={seed}"] if seed is not None else []
+    cfg = with_data_clock(override(cfg, [*overrides, *extra])).validate()
+    if not any(o.startswith("model.environment_state_dim=") for o in overrides):
+        cfg = fit_environment_state_dim(cfg, [p for p in robot if (Path(p) / "meta/info.json").is_file()])
+    return cfg
+
+
 def loader_config(cfg: TrainConfig):
     """The data layer's LoaderConfig for this run: shapes from the model, mixing from ``cfg.data``."""
     from traj2action.data.loader import LoaderConfig
