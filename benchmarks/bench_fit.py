@@ -25,9 +25,10 @@ from traj2action.calib.camera import Camera
 from traj2action.calib.extrinsics import calibrate_extrinsics, detect_tags
 from traj2action.calib.render import render_tag_board
 from traj2action.config import override
+from traj2action.geometry import hand_endpoint as endpoint
 from traj2action.geometry import matrix_to_axis_angle
 from traj2action.hand.fit import FitConfig, MultiViewFitter
-from traj2action.hand.mano import ManoLayer, endpoint, load_mano
+from traj2action.hand.mano import ManoLayer, load_mano
 from traj2action.hand.standin import STANDIN_PATH
 from traj2action.hand.synthetic import fake_detections, hand_motion, look_at, virtual_cameras
 

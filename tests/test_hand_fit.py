@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 import torch
 
+from traj2action.geometry import hand_endpoint as endpoint
 from traj2action.hand.fit import FitConfig, MultiViewFitter, cosine_lr, kabsch, triangulate
-from traj2action.hand.mano import ManoLayer, endpoint, load_mano
+from traj2action.hand.mano import ManoLayer, load_mano
 from traj2action.hand.standin import STANDIN_PATH
 from traj2action.hand.synthetic import fake_detections, hand_motion, virtual_cameras
 

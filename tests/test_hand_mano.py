@@ -7,13 +7,13 @@ import pytest
 import scipy.sparse
 import torch
 
+from traj2action.geometry import hand_endpoint as endpoint
 from traj2action.hand.mano import (
     MANO21_TO_MEDIAPIPE,
     MEDIAPIPE_TO_MANO21,
     TIP_VERTEX_IDS,
     ManoFileError,
     ManoLayer,
-    endpoint,
     load_mano,
     model_from_dict,
 )

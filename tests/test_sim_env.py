@@ -9,14 +9,17 @@ from traj2action.constants import (
     ENVIRONMENT_STATE,
     IMAGE_EGO,
     IMAGE_LEFT,
+    INDEX_TIP,
     STATE,
     STATE_QUAT_REFERENCE,
+    THUMB_TIP,
     TRAJECTORY_STATE,
 )
+from traj2action.geometry import hand_endpoint as endpoint
 from traj2action.geometry import pose_delta
 from traj2action.sim import TASKS, eval_configs, make_env
 from traj2action.sim.experts import make_expert
-from traj2action.sim.hand import INDEX_TIP, THUMB_TIP, endpoint, keypoints_local
+from traj2action.sim.hand import keypoints_local
 from traj2action.sim.robot import gripper_hysteresis
 
 

@@ -36,6 +36,13 @@ IMAGE_MASK_PREFIX = "observation.image_masks."
 # real measurement. Datasets and the policy server refuse it.
 MAX_PHYSICAL = 1e4
 
+# Hand keypoints, MANO-21 order (docs/hand.md): 0 wrist, 16 thumb tip, 17 index tip. The hand's endpoint
+# (DESIGN.md) is the midpoint of those two tips: ``geometry.hand_endpoint``.
+NUM_HAND_KEYPOINTS = 21
+THUMB_TIP, INDEX_TIP = 16, 17
+# Fixed evaluation (and validation) configurations per simulated task.
+NUM_EVAL_CONFIGS = 50
+
 # Dimensions.
 STATE_DIM = 8  # xyz (3) + quaternion xyzw (4) + gripper width (1)
 # The state quaternion's sign: the hemisphere of the gripper pointing down (fingers closing along world x),

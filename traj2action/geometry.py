@@ -135,3 +135,10 @@ def apply_delta(pos: np.ndarray, quat: np.ndarray, delta: np.ndarray) -> tuple[n
     new_pos = np.asarray(pos, dtype=np.float64) + delta[..., :3]
     new_quat = quat_multiply(axis_angle_to_quat(delta[..., 3:6]), quat)
     return new_pos, new_quat / np.linalg.norm(new_quat, axis=-1, keepdims=True)
+
+
+def hand_endpoint(keypoints):
+    """(..., 21, 3) MANO-21 keypoints (numpy or torch) -> (..., 3) midpoint of the thumb and index tips."""
+    from traj2action.constants import INDEX_TIP, THUMB_TIP
+
+    return 0.5 * (keypoints[..., THUMB_TIP, :] + keypoints[..., INDEX_TIP, :])

@@ -23,7 +23,7 @@ from traj2action.robot.interfaces import Robot
 
 from .metrics import summarise
 
-NUM_CONFIGS = 50
+NUM_CONFIGS = C.NUM_EVAL_CONFIGS
 START_SEED = 10_000
 
 

@@ -19,9 +19,9 @@ import torch
 
 from traj2action.calib.camera import Camera
 from traj2action.config import frozen
-from traj2action.geometry import matrix_to_axis_angle
+from traj2action.geometry import hand_endpoint, matrix_to_axis_angle
 
-from .mano import NUM_KEYPOINTS, ManoLayer, endpoint
+from .mano import NUM_KEYPOINTS, ManoLayer
 
 PALM = (0, 1, 4, 7, 10, 13)  # wrist, the four MCPs and the thumb CMC: rigid with the global rotation
 
@@ -62,7 +62,7 @@ class FitResult:
     @property
     def endpoint(self) -> np.ndarray:
         """(T, 3) thumb-tip / index-tip midpoint."""
-        return endpoint(self.keypoints_3d)
+        return hand_endpoint(self.keypoints_3d)
 
 
 def cosine_lr(step: int, total: int, start: float, end: float) -> float:

@@ -19,11 +19,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from traj2action import constants as C
+
 NUM_JOINTS = 16
-NUM_KEYPOINTS = 21
+NUM_KEYPOINTS = C.NUM_HAND_KEYPOINTS
 # The standard MANO fingertip vertex ids (as used by smplx), thumb, index, middle, ring, pinky.
 TIP_VERTEX_IDS = (744, 320, 443, 554, 671)
-THUMB_TIP, INDEX_TIP = 16, 17
 # Landmark orders: mediapipe[i] == mano21[MEDIAPIPE_TO_MANO21[i]] and mano21[k] == mediapipe[MANO21_TO_MEDIAPIPE[k]].
 MEDIAPIPE_TO_MANO21 = (0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20)
 MANO21_TO_MEDIAPIPE = tuple(int(i) for i in np.argsort(MEDIAPIPE_TO_MANO21))
@@ -42,11 +43,6 @@ MANO_KEYS = (
 
 class ManoFileError(ValueError):
     """A MANO model file is missing, unreadable, or lacks a key; the message names the file and the key."""
-
-
-def endpoint(keypoints: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
-    """(..., 21, 3) MANO-21 keypoints -> (..., 3) midpoint of the thumb tip and the index tip."""
-    return 0.5 * (keypoints[..., THUMB_TIP, :] + keypoints[..., INDEX_TIP, :])
 
 
 class _ChumpyShim:

@@ -15,10 +15,11 @@ import numpy as np
 from traj2action import constants as C
 from traj2action.calib.camera import CalibrationError, Camera, select_cameras
 from traj2action.config import frozen
+from traj2action.geometry import hand_endpoint
 
 from .detect import DetectorConfig, HandDetector
 from .fit import FitConfig, FitResult, MultiViewFitter
-from .mano import MANO21_TO_MEDIAPIPE, NUM_KEYPOINTS, ManoLayer, endpoint
+from .mano import MANO21_TO_MEDIAPIPE, NUM_KEYPOINTS, ManoLayer
 from .session import Session
 
 HAND_PREFIX = "observation.hand."
@@ -148,7 +149,7 @@ def episode_arrays(fit: FitResult, gap_fill: str) -> EpisodeArrays:
     pose = fill_gaps(np.nan_to_num(np.concatenate([fit.global_orient, fit.hand_pose], 1)), valid, "hold")
     transl = fill_gaps(np.nan_to_num(fit.transl), valid, "hold")
     return EpisodeArrays(
-        endpoint=endpoint(kp),
+        endpoint=hand_endpoint(kp),
         keypoints_3d=kp,
         mano_pose=pose,
         mano_transl=transl,

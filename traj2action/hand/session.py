@@ -17,6 +17,8 @@ import av
 import cv2
 import numpy as np
 
+from traj2action import constants as C
+
 SESSION_FILE = "session.json"
 SESSION_FORMAT = "traj2action-session"
 SESSION_VERSION = 1
@@ -26,7 +28,7 @@ TIMESTAMPS_FILE = "timestamps.npy"
 KEYPOINTS_FILE = "keypoints_2d.npz"
 GROUND_TRUTH_FILE = "ground_truth.npz"
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
-NUM_KEYPOINTS = 21
+NUM_KEYPOINTS = C.NUM_HAND_KEYPOINTS
 
 
 class SessionError(ValueError):

@@ -171,7 +171,9 @@ def synthetic_session(
     """Write a session (docs/hand.md) of generated MANO motion seen by ``cameras`` (the first is ``left``),
     plus an ego view. Returns the session path, the ground truth and the detections (T, V, 21, 3) in
     MANO-21 order; ``with_keypoints`` also stores them as the session's ``keypoints_2d.npz``."""
-    from .mano import MEDIAPIPE_TO_MANO21, endpoint
+    from traj2action.geometry import hand_endpoint as endpoint
+
+    from .mano import MEDIAPIPE_TO_MANO21
     from .session import SessionMeta, SessionWriter
 
     motion = hand_motion(layer, num_frames, fps, seed)

@@ -15,6 +15,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from traj2action.constants import INDEX_TIP, THUMB_TIP
+from traj2action.constants import NUM_HAND_KEYPOINTS as NUM_KEYPOINTS
 from traj2action.geometry import (
     axis_angle_to_matrix,
     matrix_to_quat,
@@ -24,8 +26,6 @@ from traj2action.geometry import (
 from traj2action.sim.robot import gripper_hysteresis
 from traj2action.sim.scene import CAMERA_FOVY, _fmt, lookat_xyaxes
 
-NUM_KEYPOINTS = 21
-THUMB_TIP, INDEX_TIP = 16, 17
 # Finger chains as keypoint indices base -> tip (wrist excluded).
 CHAINS = {
     "index": (1, 2, 3, 17),
@@ -85,11 +85,6 @@ def keypoints_local(aperture: float) -> np.ndarray:
 def keypoints_world(pos: np.ndarray, quat: np.ndarray, aperture: float) -> np.ndarray:
     """(21, 3) world keypoints for a hand whose endpoint is at ``pos`` with orientation ``quat`` (xyzw)."""
     return keypoints_local(aperture) @ quat_to_matrix(quat).T + pos
-
-
-def endpoint(keypoints: np.ndarray) -> np.ndarray:
-    """Midpoint of the thumb tip and the index tip, (..., 21, 3) -> (..., 3)."""
-    return 0.5 * (keypoints[..., THUMB_TIP, :] + keypoints[..., INDEX_TIP, :])
 
 
 def hand_xml() -> str:

@@ -15,6 +15,7 @@ from typing import ClassVar, Protocol
 import numpy as np
 
 from traj2action.config import frozen
+from traj2action.constants import NUM_EVAL_CONFIGS
 from traj2action.constants import TASKS as TASK_IDS
 
 EVAL_SEED = 20250417  # the 50 evaluation configurations of every task derive from this and the task id
@@ -29,7 +30,6 @@ def _split_rng(split: str, task_id: int) -> np.random.Generator:
     return np.random.default_rng([EVAL_SEED, task_id] + ([1] if split == "val" else []))
 
 
-NUM_EVAL_CONFIGS = 50
 TRAYS = ("yellow", "blue")
 
 
