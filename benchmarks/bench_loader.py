@@ -1,6 +1,7 @@
 """Loader throughput: samples/s for state-only samples and for samples with two 96x96 video views.
 
-Generates a robot and a human dataset (30 fps, mixed 50/50), then times batches from ``make_loader``.
+Generates a robot and a human dataset (30 fps, mixed 50/50), then times batches from
+``train.data.make_dataloader``, the loader training reads, for the ``sim-state`` and ``sim`` presets.
 Video decoding is amortised by the per-worker decoded-episode cache; ``decode_fps`` reports the raw
 decoding speed (whole episodes, both cameras) so the cost of a cold cache is visible too.
 """
@@ -36,9 +37,11 @@ def _time(loader, batches: int) -> tuple[float, int]:
 
 
 def run(args: argparse.Namespace) -> dict:
+    from traj2action.config import override
     from traj2action.data import Dataset
-    from traj2action.data.loader import LoaderConfig, make_loader
     from traj2action.data.synthetic import write_synthetic
+    from traj2action.train.config import TRAIN_PRESETS
+    from traj2action.train.data import build_training_data, fit_environment_state_dim, make_dataloader
 
     tmp = None
     if args.root is None:
@@ -47,8 +50,9 @@ def run(args: argparse.Namespace) -> dict:
     else:
         root = args.root
     t0 = time.perf_counter()
-    robot = write_synthetic(root / "robot", "robot", args.episodes, args.length, 96, overwrite=True)
-    human = write_synthetic(root / "human", "human", args.episodes, args.length, 96, seed=1, overwrite=True)
+    env = {"environment_state_dim": 14, "overwrite": True}  # two objects: what a state preset reads
+    robot = write_synthetic(root / "robot", "robot", args.episodes, args.length, 96, **env)
+    human = write_synthetic(root / "human", "human", args.episodes, args.length, 96, seed=1, **env)
     write_s = time.perf_counter() - t0
     print(f"[bench loader] wrote 2 x {args.episodes} episodes in {write_s:.1f} s", file=sys.stderr)
 
@@ -67,16 +71,18 @@ def run(args: argparse.Namespace) -> dict:
         "write_s": round(write_s, 2),
         "decode_fps": round(decode_fps, 1),
     }
-    for name, images in (("state_only", False), ("two_views_96", True)):
-        cfg = LoaderConfig(
-            image_size=96,
-            images=images,
-            human_ratio=0.5,
-            batch_size=args.batch_size,
-            num_workers=args.workers,
-            num_samples=args.batch_size * (args.batches + 2) * 4,
+    for name, preset in (("state_only", "sim-state"), ("two_views_96", "sim")):
+        cfg = override(
+            TRAIN_PRESETS[preset],
+            [
+                f"batch_size={args.batch_size}",
+                f"num_workers={args.workers}",
+                "data.mixing=ratio",
+                "data.human_ratio=0.5",
+            ],
         )
-        loader = make_loader([robot, human], cfg)
+        cfg = fit_environment_state_dim(cfg, [robot])
+        loader = make_dataloader(build_training_data(cfg, [robot], [human]), cfg)
         dt, n = _time(loader, args.batches)
         out[f"{name}_samples_per_s"] = round(n / dt, 1)
         print(f"[bench loader] {name}: {n / dt:.0f} samples/s", file=sys.stderr)

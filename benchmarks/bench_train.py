@@ -73,15 +73,12 @@ def _timed_steps(policy, optimizer, batches, autocast: bool, loss_fn=None) -> li
 
 
 def run(args: argparse.Namespace) -> dict:
-    from torch.utils.data import DataLoader
-
     from traj2action.config import override
     from traj2action.data.synthetic import write_synthetic
     from traj2action.model.policy import build_policy
     from traj2action.train.config import TRAIN_PRESETS, with_variant
-    from traj2action.train.data import build_training_data, fit_environment_state_dim
+    from traj2action.train.data import build_training_data, fit_environment_state_dim, make_dataloader
     from traj2action.train.optim import build_optimizer
-    from traj2action.train.sampler import StepBatchSampler
     from traj2action.train.trainer import TrainingLoss
 
     if args.threads > 0:
@@ -120,14 +117,8 @@ def run(args: argparse.Namespace) -> dict:
         torch.manual_seed(0)
         policy = build_policy(cfg.model, data.stats)
         optimizer = build_optimizer(list(policy.parameters()), cfg.optim)
-        mixture = data.mixture(cfg)
-        rows = mixture.batch_size
-        loader = DataLoader(
-            data.dataset,
-            batch_sampler=StepBatchSampler(mixture, seed=0),
-            num_workers=cfg.num_workers,
-            collate_fn=data.collate,
-        )
+        rows = data.mixture(cfg).batch_size
+        loader = make_dataloader(data, cfg)  # what training reads
         it = iter(loader)
         batch = next(it)
         fps = flops_per_sample(policy, batch, rows, autocast)

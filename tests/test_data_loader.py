@@ -7,9 +7,20 @@ import pytest
 
 from traj2action import constants as C
 from traj2action.data import Dataset, DatasetError
-from traj2action.data.loader import LoaderConfig, TrajectoryDataset, make_loader
+from traj2action.data.loader import LoaderConfig, TrajectoryDataset
 from traj2action.data.synthetic import write_synthetic
 from traj2action.data.transforms import prepare_observation, resize_with_pad
+
+
+def _training_loader(robot, human=(), *overrides):
+    """The loader training reads (train.data.make_dataloader), for the tiny preset."""
+    from traj2action.config import override
+    from traj2action.train.config import TRAIN_PRESETS
+    from traj2action.train.data import build_training_data, fit_environment_state_dim, make_dataloader
+
+    cfg = fit_environment_state_dim(override(TRAIN_PRESETS["tiny"], list(overrides)), [robot])
+    data = build_training_data(cfg, [robot], list(human))
+    return make_dataloader(data, cfg), data
 
 
 @pytest.fixture(scope="module")
@@ -106,8 +117,10 @@ def test_human_rows_carry_their_own_environment_state(pair, tmp_path):
 
 
 def test_batches_collate(pair):
-    cfg = LoaderConfig(image_size=32, chunk_size=8, batch_size=6, human_ratio=0.5)
-    b = next(iter(make_loader(list(pair), cfg)))
+    loader, _ = _training_loader(
+        pair[0], [pair[1]], "batch_size=6", "data.mixing=ratio", "data.human_ratio=0.5"
+    )
+    b = next(iter(loader))
     assert b[C.ACTION].shape == (6, 8, 7) and b[C.TRAJECTORY].shape == (6, 8, 3)
     assert b[f"{C.IMAGE_PREFIX}left"].shape == (6, 3, 32, 32)
     assert b[C.HAS_ACTION].dtype.is_floating_point is False and len(b[C.TASK]) == 6
@@ -115,22 +128,26 @@ def test_batches_collate(pair):
 
 @pytest.mark.parametrize("ratio", [0.0, 0.25, 0.8, 1.0])
 def test_mixing_ratio(pair, ratio):
-    cfg = LoaderConfig(
-        images=False, chunk_size=4, batch_size=100, human_ratio=ratio, num_samples=4000, seed=3
-    )
-    td = TrajectoryDataset(list(pair), cfg)
-    human = td.is_human
-    idx = np.fromiter(iter(make_loader(td, cfg).sampler), int)
-    frac = human[idx].mean()
+    """``ratio`` mixing draws a human row with probability ``ratio``, the same rows for the same seed."""
+    import itertools
+
+    overrides = ("batch_size=100", "data.mixing=ratio", f"data.human_ratio={ratio}", "seed=3")
+
+    def draws():
+        loader, data = _training_loader(pair[0], [pair[1]], *overrides)
+        return np.concatenate(list(itertools.islice(iter(loader.batch_sampler), 40))), data
+
+    idx, data = draws()
+    frac = data.dataset.is_human[idx].mean()
     assert abs(frac - ratio) < 0.03
-    # seeded: same draws again
-    idx2 = np.fromiter(iter(make_loader(td, cfg).sampler), int)
-    np.testing.assert_array_equal(idx, idx2)
+    np.testing.assert_array_equal(idx, draws()[0])
 
 
 def test_state_only_and_workers(pair):
-    cfg = LoaderConfig(images=False, chunk_size=4, batch_size=8, num_workers=1, num_samples=16)
-    batches = list(make_loader(list(pair), cfg))
+    import itertools
+
+    loader, _ = _training_loader(pair[0], (), "model.use_images=false", "batch_size=8", "num_workers=1")
+    batches = list(itertools.islice(iter(loader), 2))
     assert len(batches) == 2 and f"{C.IMAGE_PREFIX}left" not in batches[0]
 
 
@@ -169,10 +186,10 @@ def test_prepare_observation_resize_with_pad():
 @pytest.mark.timeout(120)
 def test_forked_workers_after_parent_decoded(pair):
     """swscale's thread pool does not survive fork(): converting frames must not deadlock workers."""
+    import itertools
+
     robot, _ = pair
     Dataset(robot).frames(C.IMAGE_LEFT, 0)  # the parent decodes (and converts) video first
-    cfg = LoaderConfig(
-        image_size=32, chunk_size=4, batch_size=4, num_workers=1, num_samples=8, mp_context="fork"
-    )
-    batches = list(make_loader([robot], cfg))
+    loader, _ = _training_loader(robot, (), "batch_size=4", "num_workers=1")
+    batches = list(itertools.islice(iter(loader), 2))
     assert len(batches) == 2 and batches[0][C.IMAGE_LEFT].shape == (4, 3, 32, 32)

@@ -12,10 +12,8 @@ as ``traj2action dataset resample`` does; zeros and all-padded for human rows), 
 holds still: trajectory points repeat the last position, actions are a zero motion with the last gripper
 command (DESIGN.md, padding in time). Values are raw (not normalised).
 
-Mixing: with ``human_ratio = r`` every draw picks a human sample with probability ``r`` (a
-``WeightedRandomSampler`` over all frames, seeded), so ``r`` is the *expected* fraction of human samples
-in a batch; within an embodiment, frames are drawn uniformly. ``human_ratio=None`` draws every frame
-uniformly (the natural ratio of the datasets' sizes).
+``sample_weights(r)`` gives the weights of ``ratio`` mixing (a human sample with probability ``r``, frames
+uniform within an embodiment; None: every frame uniformly); the trainer's sampler draws with them.
 """
 
 from __future__ import annotations
@@ -26,7 +24,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, RandomSampler, WeightedRandomSampler
 
 from traj2action import constants as C
 from traj2action.config import frozen
@@ -39,24 +36,17 @@ from .transforms import image_to_model
 
 @frozen
 class LoaderConfig:
+    """What one sample holds. How samples are drawn into batches (mixing, batch size, workers) is the
+    trainer's (``train.data.make_dataloader``), the one loader that training and ``bench loader`` run."""
+
     image_size: int = 96
     cameras: tuple[str, ...] = C.CAMERAS
     chunk_size: int = C.CHUNK
     human_trajectory_fps: float = 30.0
     robot_trajectory_fps: float = 10.0
-    human_ratio: float | None = None  # expected fraction of human samples; None: uniform over all frames
     images: bool = True  # False: state-only samples (no image keys)
     use_environment_state: bool = True  # include observation.environment_state when a dataset has it
-    batch_size: int = 32
-    num_workers: int = 0
-    num_samples: int | None = None  # draws per epoch; None: total number of frames
-    seed: int = 0
-    drop_last: bool = True
     cache_mb: float = 512  # decoded-frame cache per dataset per worker
-    pin_memory: bool = False
-    # worker start method ("fork", "spawn", "forkserver"); None: the platform default. Forked workers are
-    # safe after the parent decoded or encoded video (see traj2action.data.video).
-    mp_context: str | None = None
 
 
 def _as_dataset(src: str | Path | Dataset, cache_mb: float) -> Dataset:
@@ -201,37 +191,3 @@ class TrajectoryDataset(torch.utils.data.Dataset):
         out[C.TASK] = self._tasks[d][e]
         out["embodiment"] = ds.embodiment
         return out
-
-
-def make_sampler(dataset: TrajectoryDataset, cfg: LoaderConfig):
-    g = torch.Generator().manual_seed(cfg.seed)
-    n = cfg.num_samples or len(dataset)
-    if cfg.human_ratio is None:
-        return RandomSampler(
-            dataset, replacement=False, num_samples=n if cfg.num_samples else None, generator=g
-        )
-    w = torch.as_tensor(dataset.sample_weights(cfg.human_ratio), dtype=torch.double)
-    return WeightedRandomSampler(w, num_samples=n, replacement=True, generator=g)
-
-
-def make_loader(
-    sources: Iterable[str | Path | Dataset] | TrajectoryDataset,
-    cfg: LoaderConfig | None = None,
-    trajectory_fps: Sequence[float | None] | None = None,
-) -> DataLoader:
-    """A DataLoader of default-collated batches (``task`` and ``embodiment`` become lists of str)."""
-    cfg = cfg or LoaderConfig()
-    ds = (
-        sources if isinstance(sources, TrajectoryDataset) else TrajectoryDataset(sources, cfg, trajectory_fps)
-    )
-    return DataLoader(
-        ds,
-        batch_size=cfg.batch_size,
-        sampler=make_sampler(ds, cfg),
-        num_workers=cfg.num_workers,
-        drop_last=cfg.drop_last,
-        pin_memory=cfg.pin_memory,
-        persistent_workers=cfg.num_workers > 0,
-        # with spawn, datasets pickle to the workers without their caches (see Dataset.__getstate__)
-        multiprocessing_context=(cfg.mp_context or None) if cfg.num_workers > 0 else None,
-    )

@@ -10,14 +10,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.data import DataLoader, default_collate
 from torch.utils.data import Dataset as TorchDataset
-from torch.utils.data import default_collate
 
 from traj2action import constants as C
 from traj2action.model.config import ModelConfig
 
 from .config import TrainConfig
-from .sampler import Mixture
+from .sampler import Mixture, StepBatchSampler
 
 
 @dataclasses.dataclass
@@ -155,11 +155,41 @@ def loader_config(cfg: TrainConfig):
         chunk_size=m.chunk,
         human_trajectory_fps=cfg.data.human_trajectory_fps,
         robot_trajectory_fps=cfg.data.robot_trajectory_fps,
-        human_ratio=cfg.data.human_ratio,
         images=m.use_images,
         use_environment_state=m.environment_state_dim > 0,
         cache_mb=cfg.data.cache_mb,
-        seed=cfg.seed,
+    )
+
+
+def make_dataloader(
+    data: TrainingData,
+    cfg: TrainConfig,
+    start_step: int = 0,
+    rank: int = 0,
+    world_size: int = 1,
+    pin_memory: bool = False,
+) -> DataLoader:
+    """The loader training reads and ``bench loader`` times: one micro-batch of ``cfg.data.mixing``'s rows
+    per iteration for steps ``start_step, ..`` (forever), a pure function of (seed, step), so a resumed run
+    draws exactly what an uninterrupted one draws. Workers are forked (safe after the parent decoded video,
+    see ``traj2action.data.video``)."""
+    sampler = StepBatchSampler(
+        data.mixture(cfg),
+        cfg.seed,
+        start_step=start_step,
+        grad_accum=cfg.grad_accum,
+        rank=rank,
+        world_size=world_size,
+    )
+    return DataLoader(
+        data.dataset,
+        batch_sampler=sampler,
+        num_workers=cfg.num_workers,
+        collate_fn=data.collate,
+        persistent_workers=cfg.num_workers > 0,
+        pin_memory=pin_memory,
+        # Its own generator: creating the iterator must not draw from the global RNG the model uses.
+        generator=torch.Generator().manual_seed(cfg.seed * 1_000_003 + start_step),
     )
 
 

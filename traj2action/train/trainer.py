@@ -22,7 +22,6 @@ from typing import Any
 
 import torch
 from torch import nn
-from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from traj2action.config import ConfigError, diff, from_dict, to_dict
@@ -32,10 +31,9 @@ from traj2action.model.policy import InputError
 
 from . import checkpoint as ck
 from .config import RESUMABLE_FIELDS, TrainConfig
-from .data import TrainingData
+from .data import TrainingData, make_dataloader
 from .optim import build_optimizer, build_scheduler
 from .rng import rng_state, seed_everything, set_rng_state
-from .sampler import StepBatchSampler
 
 RUN_INFO = "run.json"
 METRICS = "metrics.jsonl"  # one JSON line per logged step: step, losses, lr, grad_norm, samples_per_s
@@ -232,23 +230,13 @@ def train(
     loss_module = TrainingLoss(policy, compile=cfg.compile)
     model, optimizer = accelerator.prepare(loss_module, optimizer)
 
-    sampler = StepBatchSampler(
-        mixture,
-        cfg.seed,
+    loader = make_dataloader(
+        data,
+        cfg,
         start_step=start,
-        grad_accum=cfg.grad_accum,
         rank=accelerator.process_index,
         world_size=world,
-    )
-    loader = DataLoader(
-        data.dataset,
-        batch_sampler=sampler,
-        num_workers=cfg.num_workers,
-        collate_fn=data.collate,
-        persistent_workers=cfg.num_workers > 0,
         pin_memory=accelerator.device.type == "cuda",
-        # Its own generator: creating the iterator must not draw from the global RNG the model uses.
-        generator=torch.Generator().manual_seed(cfg.seed * 1_000_003 + start),
     )
     if cfg.log_with:
         accelerator.init_trackers("train")
