@@ -193,3 +193,19 @@ def test_forked_workers_after_parent_decoded(pair):
     loader, _ = _training_loader(robot, (), "batch_size=4", "num_workers=1")
     batches = list(itertools.islice(iter(loader), 2))
     assert len(batches) == 2 and batches[0][C.IMAGE_LEFT].shape == (4, 3, 32, 32)
+
+
+def test_a_sample_is_the_servers_transform_of_its_raw_frame(pair):
+    """Training and serving share one observation transform: every observation key of a dataset item is
+    ``prepare_observation`` of the item's raw frame (what a robot would send), human rows included."""
+    robot, human = pair
+    cfg = LoaderConfig(image_size=32, chunk_size=8)
+    td = TrajectoryDataset([robot, human], cfg)
+    for i in (3, 60, 120 + 7):  # robot rows, a human row (no state, one camera, no environment state)
+        item, raw = td[i], td.raw_frame(i)
+        obs = prepare_observation(raw, cfg.image_size, cfg.cameras, td.env_dim)
+        assert set(obs) <= set(item)
+        for key, value in obs.items():
+            np.testing.assert_array_equal(item[key], value, err_msg=key)
+    assert C.STATE not in td.raw_frame(127) and not td[127][C.STATE].any()
+    assert td.raw_frame(3)[C.IMAGE_LEFT].dtype == np.uint8

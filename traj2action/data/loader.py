@@ -31,7 +31,7 @@ from traj2action.config import frozen
 from .errors import DatasetError
 from .reader import Dataset
 from .resample import interval_actions
-from .transforms import image_to_model
+from .transforms import prepare_observation
 
 
 @frozen
@@ -139,6 +139,25 @@ class TrajectoryDataset(torch.utils.data.Dataset):
         start = int(self.datasets[d].episode_bounds()[e, 0])
         return d, e, r - start
 
+    def raw_frame(self, i: int) -> dict[str, Any]:
+        """Item ``i``'s observation as a robot (or a human rig) would send it: uint8 (H, W, 3) images of
+        the configured cameras the dataset has, the vectors it records, the task."""
+        cfg = self.cfg
+        d, e, t = self.locate(int(i))
+        ds = self.datasets[d]
+        a = int(ds.episode_bounds()[e][0])
+        raw: dict[str, Any] = {C.TRAJECTORY_STATE: ds.column(C.TRAJECTORY_STATE)[a + t]}
+        if cfg.images:
+            for key in self._cam_keys:
+                if key in ds.camera_keys:
+                    raw[key] = ds.frames(key, e, [t])[0]
+        if ds.embodiment == "robot":
+            raw[C.STATE] = ds.column(C.STATE)[a + t]
+        if self.env_dim is not None and C.ENVIRONMENT_STATE in ds.features:
+            raw[C.ENVIRONMENT_STATE] = ds.column(C.ENVIRONMENT_STATE)[a + t].reshape(-1)
+        raw[C.TASK] = self._tasks[d][e]
+        return raw
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         cfg = self.cfg
         d, e, t = self.locate(int(i))
@@ -146,25 +165,17 @@ class TrajectoryDataset(torch.utils.data.Dataset):
         a, b = ds.episode_bounds()[e]
         n = int(b - a)
         h = cfg.chunk_size
-        out: dict[str, Any] = {}
-        if cfg.images:
-            for cam, key in zip(cfg.cameras, self._cam_keys, strict=True):
-                if key in ds.camera_keys:
-                    img = ds.frames(key, e, [t])[0]
-                    out[key], _ = image_to_model(img, cfg.image_size)
-                    out[f"{C.IMAGE_MASK_PREFIX}{cam}"] = True
-                else:
-                    out[key], _ = image_to_model(None, cfg.image_size)
-                    out[f"{C.IMAGE_MASK_PREFIX}{cam}"] = False
+        # The observation goes through the server's transform (zero state for human rows, and zero
+        # environment state for human sessions without a scene: image models only, see train.data).
+        out = prepare_observation(
+            self.raw_frame(i), cfg.image_size, cfg.cameras if cfg.images else (), self.env_dim
+        )
         traj_col = ds.column(C.TRAJECTORY_STATE)
-        out[C.TRAJECTORY_STATE] = traj_col[a + t].astype(np.float32)
         s = self.strides[d]
         ti = t + s * np.arange(1, h + 1)
         out[C.TRAJECTORY_IS_PAD] = ti > n - 1
         out[C.TRAJECTORY] = traj_col[a + np.minimum(ti, n - 1)].astype(np.float32)
         if ds.embodiment == "robot":
-            state = ds.column(C.STATE)
-            out[C.STATE] = state[a + t].astype(np.float32)
             frames = t + s * np.arange(h)  # action k starts at frame t + ks and ends at trajectory point k
             out[C.ACTION_IS_PAD] = frames > n - 1
             kept = np.minimum(frames, n - 1)
@@ -174,20 +185,11 @@ class TrajectoryDataset(torch.utils.data.Dataset):
                 out[C.ACTION][out[C.ACTION_IS_PAD], :6] = 0.0  # hold still, last gripper command
                 out[C.ACTION][out[C.ACTION_IS_PAD], 6] = actions[n - 1, 6]
             else:
-                out[C.ACTION] = interval_actions(state[a:b], actions, kept, s)
+                out[C.ACTION] = interval_actions(ds.column(C.STATE)[a:b], actions, kept, s)
             out[C.HAS_ACTION] = True
         else:
-            out[C.STATE] = np.zeros(C.STATE_DIM, np.float32)
             out[C.ACTION_IS_PAD] = np.ones(h, bool)
             out[C.ACTION] = np.zeros((h, C.ACTION_DIM), np.float32)
             out[C.HAS_ACTION] = False
-        if self.env_dim is not None:
-            if C.ENVIRONMENT_STATE in ds.features:
-                out[C.ENVIRONMENT_STATE] = (
-                    ds.column(C.ENVIRONMENT_STATE)[a + t].reshape(-1).astype(np.float32)
-                )
-            else:  # a human session without a scene state (real recordings): image models only, see train.data
-                out[C.ENVIRONMENT_STATE] = np.zeros(self.env_dim, np.float32)
-        out[C.TASK] = self._tasks[d][e]
         out["embodiment"] = ds.embodiment
         return out

@@ -61,12 +61,15 @@ def prepare_observation(
     raw: Mapping[str, Any],
     image_size: int | Any = 96,
     cameras: Iterable[str] | None = None,
+    environment_state_dim: int | None = None,
 ) -> dict[str, Any]:
     """Raw observation -> sample form (see module doc). ``image_size`` may also be a config object with
     ``image_size`` and ``cameras`` attributes (e.g. a :class:`~traj2action.data.loader.LoaderConfig`).
 
-    Non-image entries are passed through; numeric arrays become float32 numpy arrays. A missing
-    ``observation.state`` is filled with zeros (human rows), as in training.
+    The one transform of training (the loader passes each frame through it) and serving. Non-image entries
+    are passed through; numeric arrays become float32 numpy arrays. A missing ``observation.state`` is
+    filled with zeros (human rows), and so is a missing ``observation.environment_state`` when
+    ``environment_state_dim`` is given (a human session without a recorded scene, for an image model).
     """
     if not isinstance(image_size, int | np.integer):
         cfg = image_size
@@ -89,4 +92,6 @@ def prepare_observation(
             out[key] = arr.astype(np.float32) if arr.dtype.kind in "fiu" else arr
     if C.STATE not in out:
         out[C.STATE] = np.zeros(C.STATE_DIM, np.float32)
+    if environment_state_dim and C.ENVIRONMENT_STATE not in out:
+        out[C.ENVIRONMENT_STATE] = np.zeros(environment_state_dim, np.float32)
     return out
