@@ -1,4 +1,4 @@
-"""The attention mask of DESIGN.md section 4: the table block by block, the random-mask rows, padding, and
+"""The attention mask of docs/model.md: the table block by block, the random-mask rows, padding, and
 the same facts proven through the network (outputs and gradients)."""
 
 from __future__ import annotations

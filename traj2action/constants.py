@@ -1,4 +1,4 @@
-"""Names and sizes shared by every part of the package (DESIGN.md sections 2 and 3).
+"""Names and sizes shared by every part of the package (docs/architecture.md).
 
 Quaternions are stored in ``xyzw`` order everywhere (state, environment state, geometry helpers).
 """
@@ -37,7 +37,7 @@ IMAGE_MASK_PREFIX = "observation.image_masks."
 MAX_PHYSICAL = 1e4
 
 # Hand keypoints, MANO-21 order (docs/hand.md): 0 wrist, 16 thumb tip, 17 index tip. The hand's endpoint
-# (DESIGN.md) is the midpoint of those two tips: ``geometry.hand_endpoint``.
+# (docs/hand.md) is the midpoint of those two tips: ``geometry.hand_endpoint``.
 NUM_HAND_KEYPOINTS = 21
 THUMB_TIP, INDEX_TIP = 16, 17
 # Fixed evaluation (and validation) configurations per simulated task.
@@ -57,6 +57,6 @@ MAX_DIM = 32
 EMBODIMENTS = ("robot", "human")
 TASKS = ("pwb", "ptt", "srp", "spc")
 
-# Gripper hysteresis thresholds used when executing a command (DESIGN.md section 2).
+# Gripper hysteresis thresholds used when executing a command (docs/architecture.md).
 GRIPPER_CLOSE_ABOVE = 0.95
 GRIPPER_OPEN_BELOW = -0.95

@@ -10,7 +10,7 @@ at trajectory point ``k``; at stride 1 the recorded actions, otherwise recompute
 as ``traj2action dataset resample`` does; zeros and all-padded for human rows), ``action_is_pad`` /
 ``trajectory_is_pad``, ``has_action``, ``task`` and ``embodiment``. A chunk running past the episode end
 holds still: trajectory points repeat the last position, actions are a zero motion with the last gripper
-command (DESIGN.md, padding in time). Values are raw (not normalised).
+command (docs/data.md, episode ends). Values are raw (not normalised).
 
 ``sample_weights(r)`` gives the weights of ``ratio`` mixing (a human sample with probability ``r``, frames
 uniform within an embodiment; None: every frame uniformly); the trainer's sampler draws with them.

@@ -1,6 +1,6 @@
 """Normalisation statistics: per-feature mean/std/min/max/count, pooling, and the training ``Stats``.
 
-Pooling rules (DESIGN.md section 2): ``observation.trajectory_state`` and ``trajectory`` are pooled over
+Pooling rules (docs/architecture.md): ``observation.trajectory_state`` and ``trajectory`` are pooled over
 human and robot datasets; ``action``, ``observation.state`` and ``observation.environment_state`` come from
 robot datasets only. ``trajectory`` (the future chunk) is a sequence of trajectory-state values, so its
 stats are those of the per-frame trajectory state (every chunk element is one such value; time padding

@@ -20,7 +20,7 @@ the checkpoint was **not** trained on: on training episodes every figure looks b
     ``ground_truth_jitter_cm`` (mean norm of the second difference of the points: a jagged random walk
     shows as a jitter far above the ground truth's). ``plan_action_agreement`` compares, on robot frames,
     the end-effector path the sampled actions imply (trajectory state + summed position deltas; action k
-    ends at trajectory point k, DESIGN.md clocks) with the sampled plan, and the same for the dataset's
+    ends at trajectory point k, docs/data.md, the one clock) with the sampled plan, and the same for the dataset's
     actions and trajectory as the floor the data allow.
 ``plan_sensitivity`` (robot frames)
     At fixed flow times (0.9, 0.5, 0.2) with one fixed noise shared by every sample, the rms change of the
@@ -336,7 +336,7 @@ def plan_errors(plan: Tensor, true: Tensor, is_pad: Tensor) -> dict[str, Tensor]
 def plan_action_agreement(start: Tensor, action: Tensor, trajectory: Tensor, is_pad: Tensor) -> Tensor:
     """Per sample (B,), cm: mean distance of ``start`` + summed action position deltas and the trajectory.
 
-    Robot actions run at the robot trajectory's rate (DESIGN.md, clocks), so the path after ``k + 1``
+    Robot actions run at the robot trajectory's rate (docs/data.md, the one clock), so the path after ``k + 1``
     actions is trajectory point ``k``; compared over the non-padded points (NaN where there are none).
     """
     path = start[:, None, :3].float() + torch.cumsum(action[..., :3].float(), 1)

@@ -215,7 +215,9 @@ def evaluate_checkpoint(
     check_trained_for(task, summary_in.get("tasks"), str(path))
     policy = load_policy(path)
     mcfg = policy.cfg
-    if cfg.control_hz is None:  # chunks execute at the rate they were trained at (DESIGN.md, clocks)
+    if (
+        cfg.control_hz is None
+    ):  # chunks execute at the rate they were trained at (docs/data.md, the one clock)
         cfg = dataclasses.replace(cfg, control_hz=mcfg.control_hz)
     if cfg.max_steps is None:
         cfg = dataclasses.replace(cfg, max_steps=round(sim_task.max_seconds * cfg.control_hz))

@@ -1,4 +1,4 @@
-"""Multi-view MANO fitting to 2D keypoints (DESIGN.md section 6).
+"""Multi-view MANO fitting to 2D keypoints (docs/hand.md).
 
 Per frame: the keypoints of every usable view are triangulated (DLT) to initialise the global rotation and
 translation (Kabsch on the palm); then Adam minimises the mean squared reprojection error over views and

@@ -3,7 +3,7 @@
 Keypoint order (21): the 16 MANO joints (0 wrist; 1-3 index, 4-6 middle, 7-9 pinky, 10-12 ring, 13-15 thumb,
 each proximal to distal) followed by the five fingertips taken from mesh vertices, in the order thumb,
 index, middle, ring, pinky (16-20). The endpoint is the midpoint of keypoints 16 (thumb tip) and 17
-(index tip), DESIGN.md section 1.
+(index tip), docs/hand.md.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The mixture-of-transformers forward: each token block runs through its own expert's weights, and one
-attention per layer spans all blocks (DESIGN.md section 4).
+attention per layer spans all blocks (docs/model.md).
 
 ``mot_forward`` serves training (all blocks), the KV-cached prefix pass (VLM only, keys/values returned)
 and the cached denoising pass (expert blocks only, attending the cached prefix).

@@ -1,4 +1,4 @@
-"""Model configs and the named presets (DESIGN.md section 4).
+"""Model configs and the named presets (docs/model.md).
 
 A preset fixes the architecture; ``traj2action.config.override`` changes fields (``variant=baseline``,
 ``traj_to_action_mask_prob=0``) without copying code. Every shape the weights depend on lives here, so a
@@ -84,7 +84,7 @@ class ModelConfig:
     min_period: float = 4e-3
     max_period: float = 4.0
     # Training masks. The public implementation draws the random mask once per batch and lets the action
-    # side (S and A) attend the trajectory-state token; all off by default (DESIGN.md section 4).
+    # side (S and A) attend the trajectory-state token; all off by default (docs/model.md).
     traj_to_action_mask_prob: float = 0.2
     mask_per_batch: bool = False
     robot_state_attends_trajectory_state: bool = False
@@ -92,7 +92,7 @@ class ModelConfig:
     # Loss. L = trajectory_loss_weight * L_traj + action_loss_weight * L_action (the public code's 32-dim
     # padded mean comes to about 3:7). Padded steps (a chunk past the episode end, holding still) are
     # supervised unless loss_on_padding is off: the action expert sees the plan's padded points in training
-    # and must see learned ones at sampling (DESIGN.md, padding in time).
+    # and must see learned ones at sampling (docs/data.md, episode ends).
     # Flow time of the trajectory chunk: the paper denoises both chunks with one t (0). With a lead l > 0
     # the plan runs ahead: at action time t it is at max((t - l) / (1 - l), time_offset), clean once the
     # actions reach t = l (a departure from the paper, for studying whether the actions follow the plan).
@@ -172,7 +172,7 @@ MODEL_PRESETS: Registry = Registry("model")
 MODEL_PRESETS.register("pi0", ModelConfig())
 
 # Trains from scratch on CPU in the simulation: 96 px images, 12 px patches (64 tokens a camera),
-# byte tokenizer. Sized from DESIGN.md section 8 and measured (docs/model.md).
+# byte tokenizer. Sized from docs/model.md and measured (docs/model.md).
 _SMALL = ModelConfig(
     vision=VisionConfig(
         image_size=96, patch_size=12, width=192, depth=4, mlp_dim=768, num_heads=4, gelu_approximate="none"

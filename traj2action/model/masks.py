@@ -1,4 +1,4 @@
-"""The block attention mask of DESIGN.md section 4, as data.
+"""The block attention mask of docs/model.md, as data.
 
 Tokens carry a block id; ``BLOCK_TABLE[row, col]`` says whether a row block may attend a column block.
 Padding columns are masked everywhere; every token keeps its own diagonal so a padding row never has an

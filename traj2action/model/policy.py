@@ -53,7 +53,7 @@ class FlowHead(nn.Module):
 
 
 class Traj2ActionPolicy(nn.Module):
-    """Any variant of DESIGN.md section 4, chosen by ``cfg.variant``; ``baseline`` builds no trajectory side."""
+    """Any variant of docs/model.md, chosen by ``cfg.variant``; ``baseline`` builds no trajectory side."""
 
     def __init__(self, cfg: ModelConfig, stats: Mapping[str, Mapping[str, list[float]]]):
         super().__init__()

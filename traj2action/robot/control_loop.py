@@ -1,4 +1,4 @@
-"""THE control loop (DESIGN.md section 7), shared by evaluation, deployment and the policy-server client.
+"""THE control loop (docs/deployment.md), shared by evaluation, deployment and the policy-server client.
 
 observe -> predict a chunk -> execute its first ``execute_steps`` actions at ``control_hz`` (motion
 commands are asynchronous in the backends; the gripper goes through hysteresis) -> repeat until the

@@ -1,4 +1,4 @@
-"""Gripper hysteresis (DESIGN.md section 2): a continuous command becomes a binary open/close state."""
+"""Gripper hysteresis (docs/architecture.md): a continuous command becomes a binary open/close state."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""MuJoCo simulation: the paper's four tasks on a Franka Panda or a kinematic human hand (DESIGN.md section 5).
+"""MuJoCo simulation: the paper's four tasks on a Franka Panda or a kinematic human hand (docs/simulation.md).
 
 ``make_env(task, embodiment=...)`` gives a gymnasium-style environment; ``eval_configs(task)`` the 50
 fixed evaluation configurations; ``collect(...)`` writes demonstrations as a dataset through

@@ -1,4 +1,4 @@
-"""Record scripted demonstrations into a dataset of one embodiment (DESIGN.md section 3).
+"""Record scripted demonstrations into a dataset of one embodiment (docs/data.md).
 
 Robot episodes store the left and wrist cameras, the state, the endpoint, the object poses and the action
 ``a_t = (pose_delta(EE_t, EE_{t+1}), gripper command_t)``. Human episodes store the left and hand ("ego")

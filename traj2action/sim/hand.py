@@ -2,7 +2,7 @@
 
 Keypoint order (MANO joints, then the five tips appended thumb, index, middle, ring, pinky):
 0 wrist, 1-3 index MCP/PIP/DIP, 4-6 middle, 7-9 pinky, 10-12 ring, 13-15 thumb CMC/MCP/IP,
-16 thumb tip, 17 index tip, 18 middle tip, 19 ring tip, 20 pinky tip. The endpoint (DESIGN.md) is the
+16 thumb tip, 17 index tip, 18 middle tip, 19 ring tip, 20 pinky tip. The endpoint (docs/hand.md) is the
 midpoint of 16 and 17, and it is the origin of the hand's control frame, open or pinched.
 
 Each finger is a quadratic Bezier curve from its base to its tip, with the joints at fixed fractions of

@@ -35,7 +35,7 @@ DOWN_QUAT = matrix_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0
 
 
 def gripper_hysteresis(command: float, closed: bool) -> bool:
-    """DESIGN.md section 2: close above +0.95, open below -0.95, otherwise keep the current state."""
+    """docs/architecture.md: close above +0.95, open below -0.95, otherwise keep the current state."""
     if command > GRIPPER_CLOSE_ABOVE:
         return True
     if command < GRIPPER_OPEN_BELOW:

@@ -1,4 +1,4 @@
-"""The paper's four tasks (DESIGN.md section 5): objects, seeded configurations, plans and metrics.
+"""The paper's four tasks (docs/simulation.md): objects, seeded configurations, plans and metrics.
 
 A task knows its objects (free bodies that move, mocap bodies that stay where a configuration puts them),
 how to sample a configuration, its 50 fixed evaluation configurations, the pick-and-place steps a

@@ -138,7 +138,7 @@ RESUMABLE_FIELDS = (
 
 
 def with_data_clock(cfg: TrainConfig) -> TrainConfig:
-    """``cfg`` with the model's action rate set to the robot trajectory's fps (DESIGN.md, clocks): the
+    """``cfg`` with the model's action rate set to the robot trajectory's fps (docs/data.md, the one clock): the
     checkpoint then tells evaluation, ``run`` and ``serve`` the rate its chunks execute at."""
     return dataclasses.replace(
         cfg, model=dataclasses.replace(cfg.model, control_hz=cfg.data.robot_trajectory_fps)

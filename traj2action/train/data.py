@@ -85,7 +85,7 @@ def check_dataset(model: ModelConfig, ds, role: str) -> None:
         if model.use_images:
             return  # its rows carry images; the environment-state tokens get zeros
         # A state preset's prefix *is* the environment state: human rows without one would teach
-        # the trajectory expert to plan blind (DESIGN.md section 3; docs/training.md).
+        # the trajectory expert to plan blind (docs/data.md; docs/training.md).
         raise ValueError(
             f"{where}: a state-only model (no images) needs {C.ENVIRONMENT_STATE!r} in every dataset; "
             "this human dataset has none (real human sessions record no scene state): train an "
