@@ -164,6 +164,33 @@ class TrainResult:
     last_losses: dict[str, float]
 
 
+def _optimizer_step(model, batches, accelerator, optimizer, scheduler, cfg: TrainConfig):
+    """One optimiser step over ``cfg.grad_accum`` micro-batches. Returns the step's mean of every loss
+    ``compute_loss`` returns, the learning rate it used, and the gradient norm before clipping (None when
+    clipping is off)."""
+    sums: dict[str, float] = {}
+    for micro in range(cfg.grad_accum):
+        batch = _to_device(next(batches), accelerator.device)
+        sync = micro == cfg.grad_accum - 1
+        with (
+            accelerator.no_sync(model) if not sync else contextlib.nullcontext(),
+            accelerator.autocast(),
+            _attention_kernels(accelerator.device),
+        ):
+            losses = model(batch)
+        accelerator.backward(losses["loss"] / cfg.grad_accum)
+        for k, v in losses.items():
+            sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
+    grad_norm = None
+    if cfg.optim.grad_clip_norm > 0:
+        grad_norm = float(accelerator.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip_norm))
+    lr = scheduler.get_last_lr()[0]
+    optimizer.step()
+    scheduler.step()
+    optimizer.zero_grad(set_to_none=True)
+    return sums, lr, grad_norm
+
+
 def train(
     cfg: TrainConfig,
     run_dir: str | Path,
@@ -304,27 +331,7 @@ def train(
     model.train()
     try:
         for step in range(start, cfg.steps):
-            sums = {"loss": 0.0, "trajectory_loss": 0.0, "action_loss": 0.0}
-            for micro in range(cfg.grad_accum):
-                batch = _to_device(next(it), accelerator.device)
-                sync = micro == cfg.grad_accum - 1
-                with (
-                    accelerator.no_sync(model) if not sync else contextlib.nullcontext(),
-                    accelerator.autocast(),
-                    _attention_kernels(accelerator.device),
-                ):
-                    losses = model(batch)
-                accelerator.backward(losses["loss"] / cfg.grad_accum)
-                for k in sums:
-                    if k in losses:
-                        sums[k] += float(losses[k].detach()) / cfg.grad_accum
-            grad_norm = None
-            if cfg.optim.grad_clip_norm > 0:
-                grad_norm = float(accelerator.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip_norm))
-            lr = scheduler.get_last_lr()[0]
-            optimizer.step()
-            scheduler.step()
-            optimizer.zero_grad(set_to_none=True)
+            sums, lr, grad_norm = _optimizer_step(model, it, accelerator, optimizer, scheduler, cfg)
             if not math.isfinite(sums["loss"]):
                 raise FloatingPointError(
                     f"loss is {sums['loss']} at step {step + 1}; last good checkpoint: {ckpt_path}"
