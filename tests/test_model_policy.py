@@ -176,6 +176,10 @@ def test_cached_sampling_equals_uncached_and_noise_makes_it_deterministic(varian
     a = policy.sample(obs, noise=_noise(cfg, 2))
     b = policy.sample(obs, noise=_noise(cfg, 2), use_cache=False)
     c = policy.sample(obs, noise=_noise(cfg, 2))
+    reference, _ = _policy(variant, "denoise_kernel=reference")  # the training forward, prefix cached
+    r = reference.eval().sample(obs, noise=_noise(cfg, 2))
+    for k in a:
+        assert torch.allclose(a[k], r[k], atol=1e-5), k
     assert set(a) == ({"action", "trajectory"} if cfg.has_trajectory_expert else {"action"})
     assert a["action"].shape == (2, cfg.chunk, cfg.action_dim)
     for k in a:

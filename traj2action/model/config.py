@@ -77,6 +77,10 @@ class ModelConfig:
     max_trajectory_dim: int = C.MAX_DIM
     # Flow matching.
     num_steps: int = 10
+    # The kernel of the cached denoising step (the prefix runs once, its keys/values are reused): "stacked"
+    # runs the expert blocks stacked with prepared oneDNN weights (the CPU fast path, model.backbone);
+    # "reference" is the training forward itself (mot_forward with the cached prefix). Same results (tested).
+    denoise_kernel: Literal["stacked", "reference"] = "stacked"
     time_beta_alpha: float = 1.5
     time_beta_beta: float = 1.0
     time_scale: float = 0.999

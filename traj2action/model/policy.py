@@ -391,14 +391,9 @@ class Traj2ActionPolicy(nn.Module):
             b = _batch_size(observation)
             x_act, x_traj = self._initial_noise(noise, b, dev)
             guide = self._guidance(prefix, b, dev) if prefix is not None else None
-            if guide is None:
-                step = self.velocity if not use_cache else self._cached_velocity(observation)
-            else:  # vector-Jacobian products need the differentiable forward (the prefix cached all the same)
-                step = (
-                    self.velocity
-                    if not use_cache
-                    else self._cached_velocity(observation, differentiable=True)
-                )
+            # Guidance's vector-Jacobian products need the differentiable (reference) kernel.
+            reference = guide is not None or cfg.denoise_kernel == "reference"
+            step = self.velocity if not use_cache else self._cached_velocity(observation, reference)
             dt = -1.0 / steps
             for k in range(steps):
                 t = torch.full((b,), 1.0 + k * dt, device=dev)
@@ -457,12 +452,13 @@ class Traj2ActionPolicy(nn.Module):
             weights[1] = torch.zeros_like(targets[1])
         return targets, weights
 
-    def _cached_velocity(self, observation: Mapping, differentiable: bool = False):
+    def _cached_velocity(self, observation: Mapping, reference: bool = False):
         """Run the prefix once; return a ``velocity``-like step over the expert blocks only.
 
-        The step attends the prefix's cached keys/values and runs the expert blocks (each 1 + H tokens)
-        stacked for norms and residuals, with one prepared matmul per projection and expert; with
-        ``differentiable`` through the expert stacks' own modules instead (autograd for guidance).
+        The step attends the prefix's cached keys/values. ``reference``: through ``mot_forward``, the
+        training forward (differentiable: what guidance needs); otherwise the CPU fast kernel, the expert
+        blocks (each 1 + H tokens) stacked for norms and residuals with one prepared matmul per projection
+        and expert.
         """
         state, traj_state = self._states(observation)
         prefix, prefix_valid = self.embed_prefix(observation)
@@ -472,13 +468,13 @@ class Traj2ActionPolicy(nn.Module):
         _, cache = mot_forward([self.vlm], [prefix], mask[:, :lp, :lp], pos[:, :lp], return_cache=True)
         dev = prefix.device
         dtype = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else prefix.dtype
-        experts = None if differentiable else self._stacked_experts(dtype)
+        experts = None if reference else self._stacked_experts(dtype)
 
         def step(
             _obs: Mapping, x_act: Tensor, x_traj: Tensor | None, t: Tensor
         ) -> tuple[Tensor, Tensor | None]:
             blocks = self._suffix(state, traj_state, x_act, x_traj, t)  # each (B, 1 + H, W)
-            if differentiable:
+            if reference:
                 out, _ = mot_forward(self._stacks()[1:], blocks, mask[:, lp:], pos[:, lp:], past=cache)
                 return self._velocities(out)
             out = stacked_forward(
