@@ -3,6 +3,8 @@
 Quaternions are stored in ``xyzw`` order everywhere (state, environment state, geometry helpers).
 """
 
+from typing import Literal, get_args
+
 # Feature keys of the on-disk datasets (LeRobot naming).
 IMAGE_PREFIX = "observation.images."
 CAMERAS = ("left", "ego")
@@ -42,6 +44,10 @@ NUM_HAND_KEYPOINTS = 21
 THUMB_TIP, INDEX_TIP = 16, 17
 # Fixed evaluation (and validation) configurations per simulated task.
 NUM_EVAL_CONFIGS = 50
+
+# The model variants (docs/model.md); what each one is: ModelConfig.has_trajectory_expert and friends.
+Variant = Literal["baseline", "traj2action", "naive_cotrain", "shared_expert"]
+VARIANTS: tuple[str, ...] = get_args(Variant)
 
 # Dimensions.
 STATE_DIM = 8  # xyz (3) + quaternion xyzw (4) + gripper width (1)

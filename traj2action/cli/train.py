@@ -10,7 +10,7 @@ import shlex
 import sys
 from pathlib import Path
 
-VARIANT_CHOICES = ("baseline", "traj2action", "naive_cotrain", "shared_expert")
+from traj2action import constants as C
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--robot", type=Path, action="append", required=True, help="robot dataset dir (repeatable)"
     )
     p.add_argument("--human", type=Path, action="append", default=[], help="human dataset dir (repeatable)")
-    p.add_argument("--variant", choices=VARIANT_CHOICES, help="model variant (default: the preset's)")
+    p.add_argument("--variant", choices=C.VARIANTS, help="model variant (default: the preset's)")
     p.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, logs, run.json)")
     p.add_argument("--steps", type=int, help="optimiser steps (default: the preset's)")
     p.add_argument("--seed", type=int, help="random seed (default: the preset's)")

@@ -133,9 +133,7 @@ def check_datasets(model_cfg: Any, datasets: Sequence) -> None:
 
     for ds in datasets:
         check_dataset(model_cfg, ds, ds.embodiment)
-    if model_cfg.variant in ("baseline", "naive_cotrain") and not any(
-        ds.embodiment == "robot" for ds in datasets
-    ):
+    if not model_cfg.has_trajectory_expert and not any(ds.embodiment == "robot" for ds in datasets):
         raise ValueError(
             f"variant {model_cfg.variant!r} has no trajectory expert, so only robot datasets can be "
             "diagnosed (action errors); give a robot dataset with --data"

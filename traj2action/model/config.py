@@ -13,8 +13,8 @@ from typing import Literal
 from traj2action import constants as C
 from traj2action.config import ConfigError, Registry, frozen
 
-Variant = Literal["baseline", "traj2action", "naive_cotrain", "shared_expert"]
-VARIANTS: tuple[str, ...] = ("baseline", "traj2action", "naive_cotrain", "shared_expert")
+Variant = C.Variant
+VARIANTS: tuple[str, ...] = C.VARIANTS
 
 
 @frozen
@@ -109,9 +109,16 @@ class ModelConfig:
     control_hz: float = 10.0
     freeze_vision: bool = False
 
+    # What each variant is, in one place (everything else asks these, not the variant's name).
     @property
     def has_trajectory_expert(self) -> bool:
+        """Plans a trajectory chunk (traj2action, shared_expert); its replies carry ``trajectory``."""
         return self.variant in ("traj2action", "shared_expert")
+
+    @property
+    def learns_from_human_data(self) -> bool:
+        """Trains on human rows: every variant but the baseline (pi0), which has nothing to learn from them."""
+        return self.variant != "baseline"
 
     def validate(self) -> ModelConfig:
         """Fail early, naming the field, on shapes the network cannot be built with."""

@@ -55,8 +55,7 @@ def metadata(model_cfg: Any, source: str) -> dict[str, Any]:
             "observation": [f"{C.IMAGE_PREFIX}{c}" for c in spec.cameras]
             + [C.STATE, C.TRAJECTORY_STATE, C.TASK]
             + ([C.ENVIRONMENT_STATE] if spec.environment_state_dim else []),
-            "reply": [C.ACTION]
-            + ([C.TRAJECTORY] if model_cfg.variant in ("traj2action", "shared_expert") else []),
+            "reply": [C.ACTION] + ([C.TRAJECTORY] if model_cfg.has_trajectory_expert else []),
         },
     }
 

@@ -50,7 +50,7 @@ def check_datasets(model: ModelConfig, robot: Sequence, human: Sequence) -> None
     """Every mismatch between the datasets and the model, as one clear error before any work starts."""
     if not robot:
         raise ValueError("training needs at least one robot dataset (--robot DIR)")
-    if human and model.variant == "baseline":
+    if human and not model.learns_from_human_data:
         raise ValueError(
             "variant 'baseline' (pi0) learns from robot data only and would ignore the human datasets; "
             "drop --human, or use traj2action / naive_cotrain / shared_expert"
