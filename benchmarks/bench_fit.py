@@ -112,7 +112,7 @@ def _sim(args: argparse.Namespace) -> dict:
     from traj2action.data import Dataset
     from traj2action.hand.reconstruct import ReconstructConfig, reconstruct_session
     from traj2action.hand.session import load_session
-    from traj2action.hand.simdata import calibration_from_sim, sim_episode_to_session
+    from traj2action.hand.sim_sessions import calibration_from_sim, sim_episode_to_session
 
     layer = ManoLayer(load_mano(STANDIN_PATH))
     cams = calibration_from_sim(args.sim_dataset)

@@ -19,8 +19,8 @@ from traj2action.geometry import hand_endpoint as endpoint
 from traj2action.geometry import pose_delta
 from traj2action.sim import TASKS, eval_configs, make_env
 from traj2action.sim.experts import make_expert
-from traj2action.sim.hand import keypoints_local
-from traj2action.sim.robot import gripper_hysteresis
+from traj2action.sim.hand_agent import keypoints_local
+from traj2action.sim.panda import gripper_hysteresis
 
 
 def test_unknown_task_lists_tasks():

@@ -100,7 +100,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
 def _from_sim(args: argparse.Namespace) -> int:
     from traj2action.calib import save_calibration
     from traj2action.data import Dataset
-    from traj2action.hand.simdata import calibration_from_sim, sim_episode_to_session
+    from traj2action.hand.sim_sessions import calibration_from_sim, sim_episode_to_session
 
     episodes = args.episodes if args.episodes is not None else range(Dataset(args.dataset).num_episodes)
     paths = [

@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def pretrained_dir(path: Path) -> Path:
     """A folder written by ``save_pretrained``, found from a run, a checkpoint, or itself."""
-    from traj2action.model.checkpoint import CONFIG
+    from traj2action.model.pretrained import CONFIG
     from traj2action.train.checkpoint import PRETRAINED, resolve_checkpoint
 
     path = Path(path)

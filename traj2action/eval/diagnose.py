@@ -786,7 +786,7 @@ def closed_loop(
 
 
 def _checkpoint_path(checkpoint: Path) -> Path:
-    from traj2action.model.checkpoint import CONFIG, WEIGHTS
+    from traj2action.model.pretrained import CONFIG, WEIGHTS
     from traj2action.train import checkpoint as ck
 
     checkpoint = Path(checkpoint)

@@ -263,7 +263,7 @@ def evaluate_checkpoint(
 
 def load_policy(checkpoint: Path):
     """The policy of a training checkpoint (its ``pretrained/`` folder) or of a bare save_pretrained folder."""
-    from traj2action.model.checkpoint import load_pretrained
+    from traj2action.model.pretrained import load_pretrained
     from traj2action.train import checkpoint as ck
 
     folder = checkpoint / ck.PRETRAINED

@@ -14,8 +14,8 @@ from pathlib import Path
 import torch
 from safetensors import safe_open
 
-from traj2action.model.checkpoint import CheckpointError
 from traj2action.model.policy import Traj2ActionPolicy
+from traj2action.model.pretrained import CheckpointError
 
 PALIGEMMA = "paligemma_with_expert.paligemma."
 EXPERT = "paligemma_with_expert.gemma_expert."

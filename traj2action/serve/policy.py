@@ -152,7 +152,7 @@ def chunk_prefix(raw: dict[str, Any]):
 
 def load_policy_fn(checkpoint: str | Path, cfg: InferenceConfig | None = None):
     """(policy_fn, metadata, spec) for a checkpoint directory written by ``save_pretrained``."""
-    from traj2action.model.checkpoint import load_pretrained
+    from traj2action.model.pretrained import load_pretrained
 
     cfg = cfg or InferenceConfig()
     policy = load_pretrained(checkpoint, map_location=cfg.device)

@@ -25,8 +25,8 @@ from traj2action.constants import (
     TRAJECTORY_STATE,
 )
 from traj2action.geometry import axis_angle_to_quat, quat_multiply
-from traj2action.sim.hand import Hand, hand_xml
-from traj2action.sim.robot import DOWN_QUAT, FINGER_OPEN, HOME_QPOS, Panda
+from traj2action.sim.hand_agent import Hand, hand_xml
+from traj2action.sim.panda import DOWN_QUAT, FINGER_OPEN, HOME_QPOS, Panda
 from traj2action.sim.scene import ALL_CAMERAS, CAMERA_FOVY, STATIC_CAMERAS, build_xml, panda_xml
 from traj2action.sim.tasks import EpisodeConfig, get_task
 

@@ -15,7 +15,7 @@ import numpy as np
 from traj2action.config import frozen
 from traj2action.geometry import axis_angle_to_quat, quat_conjugate, quat_multiply, quat_to_axis_angle
 from traj2action.sim.env import HAND_DOWN_QUAT, SimEnv
-from traj2action.sim.robot import DOWN_QUAT
+from traj2action.sim.panda import DOWN_QUAT
 from traj2action.sim.tasks import Pick
 
 RETREAT_HEIGHT = 0.08  # m, straight up after releasing an object

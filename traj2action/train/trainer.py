@@ -201,8 +201,8 @@ def train(
     """Train (or resume) the run in ``run_dir`` on ``data`` up to ``cfg.steps`` optimiser steps."""
     from accelerate import Accelerator
 
-    from traj2action.model.checkpoint import load_pretrained, save_pretrained
     from traj2action.model.policy import build_policy
+    from traj2action.model.pretrained import load_pretrained, save_pretrained
 
     cfg.validate()
     run_dir = Path(run_dir)

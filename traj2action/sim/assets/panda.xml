@@ -2,7 +2,7 @@
      Kinematics follow the published Panda joint frames and limits; visual and collision geometry are
      capsules and boxes, light enough that two 96x96 cameras render in a few milliseconds.
      Arm links are visual only (no collisions); the hand and the finger pads collide.
-     Joints are driven by velocity servos (differential IK in traj2action.sim.robot), the fingers by
+     Joints are driven by velocity servos (differential IK in traj2action.sim.panda), the fingers by
      force-limited position servos. -->
 <mujoco model="panda">
   <default>

@@ -23,7 +23,7 @@ from traj2action.geometry import (
     quat_multiply,
     quat_to_matrix,
 )
-from traj2action.sim.robot import gripper_hysteresis
+from traj2action.sim.panda import gripper_hysteresis
 from traj2action.sim.scene import CAMERA_FOVY, _fmt, lookat_xyaxes
 
 # Finger chains as keypoint indices base -> tip (wrist excluded).
