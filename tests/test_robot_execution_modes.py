@@ -64,18 +64,19 @@ def test_async_and_rtc_never_idle_after_the_first_chunk_and_switch_where_the_new
     )
     holds = [st["hold"] for st in rec.steps]
     assert holds == [True] * d + [False] * 3 * s  # only the very first inference waits
-    # Which chunk and step each sent action came from: chunk 0 runs steps 3..4, then 5..7 while chunk 1
-    # is computed (it arrives after d steps and starts at its step d), and so on: s actions per chunk.
+    # Which chunk and step each sent action came from. The robot waited for chunk 0, so it runs from its
+    # step 0: steps 0..4, then 5..7 while chunk 1 is computed; chunk 1 arrives after d steps and starts at
+    # its step d (3..4, then 5..7 during the next inference), and so on: s actions per chunk after the first.
     chunk = [round(a[0] * 1000) - 1 for a in rec.sent[d:]]
     step = [round(a[5] * 1000) for a in rec.sent[d:]]
-    assert chunk == [0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2]
-    assert step == [3, 4, 5, 6, 7, 3, 4, 5, 6, 7, 3, 4, 5, 6, 7]
-    if mode == "rtc":  # the request carries the running chunk from where the new one starts
+    assert chunk == [0] * 8 + [1] * 5 + [2] * 2
+    assert step == [*range(8), *range(3, 8), 3, 4]
+    if mode == "rtc":  # the request carries the running chunk over one execution horizon
         assert C.RTC_ACTION_PREFIX not in seen[0]
         prefix = seen[1][C.RTC_ACTION_PREFIX]
-        assert prefix.shape == (H - s, 7) and seen[1][C.RTC_DELAY] == d
-        np.testing.assert_allclose(prefix[:, 5], 0.001 * np.arange(s, H))
-        assert seen[1][C.RTC_TRAJECTORY_PREFIX].shape == (H - s, 3)
+        assert prefix.shape == (s, 7) and seen[1][C.RTC_DELAY] == d
+        np.testing.assert_allclose(prefix[:, 5], 0.001 * np.arange(s, 2 * s))
+        assert seen[1][C.RTC_TRAJECTORY_PREFIX].shape == (s, 3)
     else:
         assert all(C.RTC_ACTION_PREFIX not in o for o in seen)
 

@@ -329,17 +329,22 @@ class _Episode:
                 obs = self.observe(render=True)
             running = action[k:]  # what the current chunk still holds: executed while the policy thinks
             if self.cfg.mode == "rtc" and index is not None:
+                # Guided over what the current chunk would still have executed: the committed steps and
+                # the rest of one execution horizon (its plan further out is stale, and slows the new one).
+                prefix = running[: max(s, self._expected_delay())]
                 obs = {
                     **obs,
-                    C.RTC_ACTION_PREFIX: running,
-                    C.RTC_DELAY: min(self._expected_delay(), len(running)),
+                    C.RTC_ACTION_PREFIX: prefix,
+                    C.RTC_DELAY: min(self._expected_delay(), len(prefix)),
                 }
                 if self.chunks[index].trajectory is not None:
-                    obs[C.RTC_TRAJECTORY_PREFIX] = self.chunks[index].trajectory[k:]
+                    obs[C.RTC_TRAJECTORY_PREFIX] = self.chunks[index].trajectory[k : k + len(prefix)]
             t0, state = time.monotonic(), self.states[-1]
             out, d = self._predict_while(obs, running, index)
             index, action = self._new_chunk(out, state, t0)
-            k = min(d, len(action))  # the steps that passed while it was computed
+            # The new chunk starts where the robot is: past the steps the running chunk executed while it
+            # was computed (none for the first chunk, whose inference the robot waited for).
+            k = min(d, len(running), len(action))
 
     def _expected_delay(self) -> int:
         """Control periods the next inference will take: the simulated delay, or the last measured one."""
