@@ -113,12 +113,14 @@ class EpisodeRecord:
     def jumps(self) -> tuple[float | None, float | None]:
         """Largest change of the sent translation (m per step) between consecutive steps at a seam (the
         source changes: another chunk, or holding still while the policy thinks, or back) and within one
-        chunk; None where there is none."""
-        if len(self.sent) < 2:
-            return None, None
+        chunk; None where there is none. The start of the episode (from rest into the first chunk) is no
+        seam."""
         chunk = [s["chunk"] for s in self.steps]
-        delta = np.linalg.norm(np.diff(self.sent[:, :3], axis=0), axis=1)
-        pairs = list(zip(delta, chunk, chunk[1:], strict=False))
+        first = next((i for i, c in enumerate(chunk) if c is not None), len(chunk))
+        if len(self.sent) - first < 2:
+            return None, None
+        delta = np.linalg.norm(np.diff(self.sent[first:, :3], axis=0), axis=1)
+        pairs = list(zip(delta, chunk[first:], chunk[first + 1 :], strict=False))
         seam = [d for d, a, b in pairs if a != b]
         within = [d for d, a, b in pairs if a is not None and a == b]
         return (float(max(seam)) if seam else None), (float(max(within)) if within else None)
