@@ -191,6 +191,85 @@ def _optimizer_step(model, batches, accelerator, optimizer, scheduler, cfg: Trai
     return sums, lr, grad_norm
 
 
+def _accelerator(cfg: TrainConfig, run_dir: Path):
+    """Accelerate for the run: mixed precision and trackers (TensorBoard, optionally W&B)."""
+    from accelerate import Accelerator
+
+    if "wandb" in cfg.log_with and importlib.util.find_spec("wandb") is None:
+        raise ConfigError("log_with=wandb needs the wandb package: pip install 'traj2action[wandb]'")
+    kwargs: dict[str, Any] = {}
+    if cfg.log_with:
+        kwargs.update(log_with=list(cfg.log_with), project_dir=str(run_dir / "logs"))
+    return Accelerator(mixed_precision=cfg.mixed_precision, **kwargs)
+
+
+def _restore(cfg: TrainConfig, run_dir: Path, data: TrainingData):
+    """(policy, training state or None, start step, latest checkpoint or None): the run's latest complete
+    checkpoint, checksums verified, or a fresh policy."""
+    from traj2action.model.policy import build_policy
+    from traj2action.model.pretrained import load_pretrained
+
+    latest = ck.latest_checkpoint(run_dir)
+    if latest is None:
+        return build_policy(cfg.model, data.stats), None, 0, None
+    ck.verify_checkpoint(latest, checksums=True)  # same-size corruption is refused, not resumed from
+    state = ck.load_training_state(latest)
+    return load_pretrained(latest / ck.PRETRAINED), state, int(state["step"]), latest
+
+
+def _begin_segment(run_dir: Path, info: dict[str, Any], cfg, data, command, start, accelerator) -> None:
+    """run.json for the segment that starts now: what runs, on what, from which step."""
+    _truncate_metrics(run_dir, start)
+    info.setdefault("command", command)
+    info.setdefault("started", time.strftime("%Y-%m-%dT%H:%M:%S"))
+    info.update(
+        seed=cfg.seed,
+        data=dict(data.summary),
+        status="running",
+        processes=accelerator.num_processes,
+        device=str(accelerator.device),
+        mixed_precision=cfg.mixed_precision,
+    )
+    info.pop("error", None)  # a resumed segment: the last one's failure is in its log, not here
+    info.setdefault("segments", []).append({"from_step": start, "to_step": None, "wall_s": None})
+    _write_run_info(run_dir, info)
+
+
+def _save(run_dir: Path, step: int, rows: int, cfg, data, accelerator, model, optimizer, scheduler) -> Path:
+    """Checkpoint ``step`` atomically (every process's RNG state; weights checked finite first)."""
+    from traj2action.model.pretrained import save_pretrained
+
+    training_state = {
+        "step": step,
+        "samples_seen": step * rows,
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "rng": [rng_state()],
+    }
+    gathered = accelerator.gather_for_metrics([training_state["rng"][0]], use_gather_object=True)
+    training_state["rng"] = list(gathered)
+    path = run_dir / ck.CHECKPOINTS / ck.step_dir_name(step)
+    if accelerator.is_main_process:
+        unwrapped = accelerator.unwrap_model(model).policy
+        bad = [n for n, p in unwrapped.named_parameters() if not torch.isfinite(p).all()]
+        if bad:  # never a checkpoint, nor a "finished" run, with NaN weights
+            raise FloatingPointError(
+                f"{len(bad)} parameters are not finite at step {step} (first: {bad[0]}); not saved. "
+                f"Last good checkpoint: {ck.latest_checkpoint(run_dir)}"
+            )
+        path = ck.save_checkpoint(
+            run_dir,
+            step,
+            lambda d: save_pretrained(unwrapped, d),
+            training_state,
+            to_dict(cfg),
+            extra_json={ck.DATA_SUMMARY: dict(data.summary)},
+        )
+        ck.prune(run_dir, cfg.keep_checkpoints)
+    accelerator.wait_for_everyone()
+    return path
+
+
 def train(
     cfg: TrainConfig,
     run_dir: str | Path,
@@ -198,25 +277,15 @@ def train(
     command: str | None = None,
     progress: bool = True,
 ) -> TrainResult:
-    """Train (or resume) the run in ``run_dir`` on ``data`` up to ``cfg.steps`` optimiser steps."""
-    from accelerate import Accelerator
-
-    from traj2action.model.policy import build_policy
-    from traj2action.model.pretrained import load_pretrained, save_pretrained
-
+    """Train (or resume) the run in ``run_dir`` on ``data`` up to ``cfg.steps`` optimiser steps: set up,
+    restore, then the loop of optimiser steps with logging and checkpoints, and the run record."""
     cfg.validate()
     run_dir = Path(run_dir)
     check_resume_config(run_dir, cfg, data.summary)
-    if "wandb" in cfg.log_with and importlib.util.find_spec("wandb") is None:
-        raise ConfigError("log_with=wandb needs the wandb package: pip install 'traj2action[wandb]'")
-    kwargs: dict[str, Any] = {}
-    if cfg.log_with:
-        kwargs.update(log_with=list(cfg.log_with), project_dir=str(run_dir / "logs"))
-    accelerator = Accelerator(mixed_precision=cfg.mixed_precision, **kwargs)
+    accelerator = _accelerator(cfg, run_dir)
     main = accelerator.is_main_process
     world = accelerator.num_processes
-    mixture = data.mixture(cfg)
-    rows = mixture.batch_size  # rows per step: batch_size, plus the human rows beside it
+    rows = data.mixture(cfg).batch_size  # rows per step: batch_size, plus the human rows beside it
     if rows % (cfg.grad_accum * world):
         raise ConfigError(
             f"a step's {rows} rows must be divisible by grad_accum={cfg.grad_accum} x processes={world}"
@@ -229,16 +298,8 @@ def train(
 
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
-    latest = ck.latest_checkpoint(run_dir)
     seed_everything(cfg.seed + accelerator.process_index)
-    if latest is not None:
-        ck.verify_checkpoint(latest, checksums=True)  # same-size corruption is refused, not resumed from
-        policy = load_pretrained(latest / ck.PRETRAINED)
-        state = ck.load_training_state(latest)
-        start = int(state["step"])
-    else:
-        policy = build_policy(cfg.model, data.stats)
-        state, start = None, 0
+    policy, state, start, latest = _restore(cfg, run_dir, data)
     info = _read_run_info(run_dir) if main else {}
     if start >= cfg.steps and latest is not None:
         if main:
@@ -254,9 +315,7 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         set_rng_state(state["rng"][min(accelerator.process_index, len(state["rng"]) - 1)])
-    loss_module = TrainingLoss(policy, compile=cfg.compile)
-    model, optimizer = accelerator.prepare(loss_module, optimizer)
-
+    model, optimizer = accelerator.prepare(TrainingLoss(policy, compile=cfg.compile), optimizer)
     loader = make_dataloader(
         data,
         cfg,
@@ -267,53 +326,11 @@ def train(
     )
     if cfg.log_with:
         accelerator.init_trackers("train")
-
     if main:
-        _truncate_metrics(run_dir, start)
-        info.setdefault("command", command)
-        info.setdefault("started", time.strftime("%Y-%m-%dT%H:%M:%S"))
-        info.update(
-            seed=cfg.seed,
-            data=dict(data.summary),
-            status="running",
-            processes=world,
-            device=str(accelerator.device),
-            mixed_precision=cfg.mixed_precision,
-        )
-        info.pop("error", None)  # a resumed segment: the last one's failure is in its log, not here
-        info.setdefault("segments", []).append({"from_step": start, "to_step": None, "wall_s": None})
-        _write_run_info(run_dir, info)
+        _begin_segment(run_dir, info, cfg, data, command, start, accelerator)
 
     def save(step: int) -> Path:
-        training_state = {
-            "step": step,
-            "samples_seen": step * rows,
-            "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "rng": [rng_state()],
-        }
-        gathered = accelerator.gather_for_metrics([training_state["rng"][0]], use_gather_object=True)
-        training_state["rng"] = list(gathered)
-        path = run_dir / ck.CHECKPOINTS / ck.step_dir_name(step)
-        if main:
-            unwrapped = accelerator.unwrap_model(model).policy
-            bad = [n for n, p in unwrapped.named_parameters() if not torch.isfinite(p).all()]
-            if bad:  # never a checkpoint, nor a "finished" run, with NaN weights
-                raise FloatingPointError(
-                    f"{len(bad)} parameters are not finite at step {step} (first: {bad[0]}); not saved. "
-                    f"Last good checkpoint: {ck.latest_checkpoint(run_dir)}"
-                )
-            path = ck.save_checkpoint(
-                run_dir,
-                step,
-                lambda d: save_pretrained(unwrapped, d),
-                training_state,
-                to_dict(cfg),
-                extra_json={ck.DATA_SUMMARY: dict(data.summary)},
-            )
-            ck.prune(run_dir, cfg.keep_checkpoints)
-        accelerator.wait_for_everyone()
-        return path
+        return _save(run_dir, step, rows, cfg, data, accelerator, model, optimizer, scheduler)
 
     t_start = time.monotonic()
     bar = tqdm(
