@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -11,36 +10,19 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from traj2action.files import fsync, temp_path
+from traj2action import files
 
 from . import layout as L
 from .errors import DatasetError
 
 
-def _tmp(path: Path, suffix: str) -> Path:
-    return temp_path(path, suffix)
-
-
 def write_json_atomic(path: Path, data: Any) -> None:
-    tmp = _tmp(path, ".tmp.json")
-    try:
-        tmp.write_text(json.dumps(data, indent=4, ensure_ascii=False) + "\n")
-        fsync(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    files.write_json_atomic(path, data, indent=4)  # LeRobot's metadata files are indented by 4
 
 
 def write_parquet_atomic(path: Path, table: pa.Table) -> None:
-    tmp = _tmp(path, ".tmp.parquet")
-    try:
+    with files.atomic_write(path, ".tmp.parquet") as tmp:
         pq.write_table(table, tmp, compression="snappy")
-        fsync(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def read_json(path: Path) -> Any:

@@ -84,10 +84,6 @@ def encode_frames(path: Path, frames: np.ndarray, fps: float, encoder: str | Non
             out.mux(p)
 
 
-def _tmp_next_to(path: Path) -> Path:
-    return temp_path(path, ".tmp.mp4")
-
-
 def probe(path: Path) -> dict | None:
     """Codec family ("av1", "h264", ...), width and height of the first video stream; None if unreadable."""
     import av
@@ -131,8 +127,8 @@ def append_episode(
     """
     import av
 
-    segment = _tmp_next_to(path)
-    out_path = _tmp_next_to(path)
+    segment = temp_path(path, ".tmp.mp4")
+    out_path = temp_path(path, ".tmp.mp4")
     try:
         encode_frames(segment, frames, fps)
         keep = path.exists() and bool(keep_until_s)
