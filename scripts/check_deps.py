@@ -9,6 +9,7 @@ non-zero if any case fails to resolve. Run by ``make check-deps``.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -49,10 +50,13 @@ def resolve(wheel: Path, python: str, extra: list[str], tmp: Path) -> dict:
 def main() -> int:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
+        had_build = (ROOT / "build").exists()
         subprocess.run(
             [sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", str(ROOT), "-w", str(tmp)],
             check=True,
         )
+        if not had_build:  # setuptools leaves its build tree in the checkout
+            shutil.rmtree(ROOT / "build", ignore_errors=True)
         wheel = next(tmp.glob("traj2action-*.whl"))
         results = [resolve(wheel, py, extra, tmp) for py, extra in CASES]
     print(json.dumps({"check": "dependency ranges", "cases": results}, indent=2))

@@ -1,1 +1,0 @@
-"""Command-line interface. Each module here defines ``register(subparsers)`` for one command group."""

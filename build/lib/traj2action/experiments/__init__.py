@@ -1,1 +1,0 @@
-"""The demo and the paper's experiment suites: resumable collect → train → evaluate pipelines."""

@@ -1,1 +1,0 @@
-"""Network policy serving: a websocket server and client speaking the openpi client protocol."""

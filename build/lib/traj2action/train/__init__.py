@@ -1,1 +1,0 @@
-"""Training: configs and presets, the Accelerate loop, the schedule, resumable atomic checkpoints."""
