@@ -34,11 +34,14 @@ def test_round_trip_and_projection(tmp_path):
 
 
 def test_bad_files(tmp_path):
-    with pytest.raises(CalibrationError, match="not found"):
+    with pytest.raises(CalibrationError, match="calibration file is missing"):
         load_calibration(tmp_path / "none.json")
     p = tmp_path / "c.json"
     p.write_text("{")
-    with pytest.raises(CalibrationError, match="invalid JSON"):
+    with pytest.raises(CalibrationError, match="not valid JSON"):
+        load_calibration(p)
+    p.write_text("[1, 2]")  # valid JSON, wrong shape: was an AttributeError
+    with pytest.raises(CalibrationError, match="calibration file must be a JSON object, got a list"):
         load_calibration(p)
     good = json.loads(save_calibration(p, {"a": _cam()}).read_text())
     good["cameras"]["a"]["K"] = [[1, 0], [0, 1]]

@@ -62,7 +62,7 @@ def test_frame_folder_and_bad_inputs(tmp_path):
     with pytest.raises(SessionError, match="left_camera"):
         load_session(root)
     (root / "session.json").write_text("{not json")
-    with pytest.raises(SessionError, match="invalid JSON"):
+    with pytest.raises(SessionError, match="not valid JSON"):
         load_session(root)
     with pytest.raises(SessionError, match="already exists"):
         SessionWriter(root, _meta())

@@ -84,6 +84,14 @@ def read_json(path: Path, what: str = "JSON file") -> Any:
         raise FileFormatError(f"{path}: {what} is not valid JSON ({e}); damaged or half-written?") from None
 
 
+def read_json_object(path: Path, what: str = "JSON file") -> dict[str, Any]:
+    """:func:`read_json` of a file that must hold a JSON object (a list or a number is damage too)."""
+    data = read_json(path, what)
+    if not isinstance(data, dict):
+        raise FileFormatError(f"{path}: {what} must be a JSON object, got a {type(data).__name__}")
+    return data
+
+
 def read_jsonl(path: Path) -> list[Any]:
     """The records of a JSON-lines log. A torn last line (the process was killed, or the disk filled, while
     appending it) is dropped; a bad line before the last is damage, and an error naming the line."""

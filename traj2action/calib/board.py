@@ -11,6 +11,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from traj2action.files import FileFormatError, read_json_object
+
 from .camera import CalibrationError
 
 FAMILIES = {"tag36h11": cv2.aruco.DICT_APRILTAG_36h11}
@@ -73,12 +75,10 @@ def save_board(path: str | Path, board: TagBoard) -> Path:
 
 def load_board(path: str | Path) -> TagBoard:
     path = Path(path)
-    if not path.exists():
-        raise CalibrationError(f"{path}: board file not found")
     try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise CalibrationError(f"{path}: invalid JSON: {e}") from e
+        data = read_json_object(path, "board file")
+    except FileFormatError as e:
+        raise CalibrationError(str(e)) from None
     family = data.get("family", "tag36h11")
     if family not in FAMILIES:
         raise CalibrationError(

@@ -11,6 +11,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from traj2action.files import FileFormatError, read_json_object
+
 CALIBRATION_FORMAT = "traj2action-calibration"
 CALIBRATION_VERSION = 1
 
@@ -129,12 +131,10 @@ def save_calibration(
 def load_calibration(path: str | Path) -> dict[str, Camera]:
     """Calibration file -> camera name -> :class:`Camera`."""
     path = Path(path)
-    if not path.exists():
-        raise CalibrationError(f"{path}: calibration file not found")
     try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise CalibrationError(f"{path}: invalid JSON: {e}") from e
+        data = read_json_object(path, "calibration file")
+    except FileFormatError as e:
+        raise CalibrationError(str(e)) from None
     if data.get("format") != CALIBRATION_FORMAT:
         raise CalibrationError(
             f"{path}: field 'format' must be {CALIBRATION_FORMAT!r}, got {data.get('format')!r}"

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from traj2action import constants as C
+from traj2action.files import FileFormatError, read_json_object
 
 SESSION_FILE = "session.json"
 SESSION_FORMAT = "traj2action-session"
@@ -253,9 +254,9 @@ def load_session(root: str | Path) -> Session:
     if not meta_path.exists():
         raise SessionError(root, f"not a session directory (no {SESSION_FILE})")
     try:
-        data = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as e:
-        raise SessionError(meta_path, f"invalid JSON: {e}") from e
+        data = read_json_object(meta_path, "session metadata")
+    except FileFormatError as e:
+        raise SessionError(meta_path, str(e).removeprefix(f"{meta_path}: ")) from None
     meta = SessionMeta.from_json(data, meta_path)
     names = [*meta.static_cameras, *([meta.ego_camera] if meta.ego_camera else [])]
     cameras = {n: _open_camera(root, n, meta.fps) for n in names}

@@ -15,7 +15,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from traj2action.config import ConfigError, diff, from_dict, to_dict
-from traj2action.files import FileFormatError, atomic_write, read_json
+from traj2action.files import FileFormatError, atomic_write, read_json, read_json_object
 from traj2action.model.config import ModelConfig
 from traj2action.model.policy import InputError, Traj2ActionPolicy
 from traj2action.model.tokenizer import TOKENIZER_DIR
@@ -52,9 +52,9 @@ def read_config(directory: str | Path) -> ModelConfig:
     if not path.is_file():
         raise CheckpointError(f"{path} not found: not a traj2action checkpoint")
     try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path} is not valid JSON: {e}") from e
+        meta = read_json_object(path, "checkpoint config")
+    except FileFormatError as e:
+        raise CheckpointError(str(e)) from None
     if meta.get("format") != FORMAT or "model" not in meta:
         raise CheckpointError(f"{path} is not a {FORMAT} config")
     if meta.get("format_version", 0) > FORMAT_VERSION:
