@@ -18,6 +18,9 @@ def test_tiny_demo_end_to_end_and_rerun_skips(tmp_path):
         assert report["variant"] == name and len(report["trials"]) == 2
         assert (tmp_path / "runs" / name / "eval_pwb" / "trajectories.png").is_file()
     assert "traj2action" in format_table(rows)
+    kept = ("collected.json", "run.json", "report.json", "COMPLETE", "model.safetensors")
+    finished = {str(p): p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.name in kept}
+    assert len(finished) >= 8
     again = run_demo(tmp_path, "tiny", progress=False)
-    assert again["wall_s"] < result["wall_s"]
+    assert {str(p): p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.name in kept} == finished
     assert [r["score"] for r in again["rows"]] == [r["score"] for r in rows]

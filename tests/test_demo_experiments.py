@@ -86,8 +86,16 @@ def test_tiny_zero_shot_suite_end_to_end(tmp_path):
     assert saved["rows"][1]["command"].startswith("traj2action train")
     assert (tmp_path / "docs" / "results" / "zero-shot.png").is_file()
     assert "zs_traj_human" in md.read_text()
+    finished = _stamps(tmp_path / "out")
     again = run_suite("zero-shot", tmp_path / "out", "tiny", results_md=md, progress=False)
-    assert again["wall_s"] < result["wall_s"]  # finished runs are skipped
+    assert _stamps(tmp_path / "out") == finished  # finished datasets, runs and evaluations are not rewritten
+    assert [r["score"] for r in again["rows"]] == [r["score"] for r in rows]
+
+
+def _stamps(root):
+    """Modification times of every dataset, checkpoint, run record and evaluation report under ``root``."""
+    kept = ("collected.json", "run.json", "report.json", "COMPLETE", "model.safetensors")
+    return {str(p): p.stat().st_mtime_ns for p in sorted(root.rglob("*")) if p.name in kept}
 
 
 def test_a_run_dir_of_another_command_is_refused_not_reused(tmp_path):
