@@ -142,10 +142,13 @@ class TrajectoryDataset(torch.utils.data.Dataset):
     def raw_frame(self, i: int) -> dict[str, Any]:
         """Item ``i``'s observation as a robot (or a human rig) would send it: uint8 (H, W, 3) images of
         the configured cameras the dataset has, the vectors it records, the task."""
-        cfg = self.cfg
         d, e, t = self.locate(int(i))
+        return self._raw(d, e, t, int(self.datasets[d].episode_bounds()[e][0]))
+
+    def _raw(self, d: int, e: int, t: int, a: int) -> dict[str, Any]:
+        """:meth:`raw_frame` of frame ``t`` of episode ``e`` (starting at row ``a``) of dataset ``d``."""
+        cfg = self.cfg
         ds = self.datasets[d]
-        a = int(ds.episode_bounds()[e][0])
         raw: dict[str, Any] = {C.TRAJECTORY_STATE: ds.column(C.TRAJECTORY_STATE)[a + t]}
         if cfg.images:
             for key in self._cam_keys:
@@ -168,7 +171,7 @@ class TrajectoryDataset(torch.utils.data.Dataset):
         # The observation goes through the server's transform (zero state for human rows, and zero
         # environment state for human sessions without a scene: image models only, see train.data).
         out = prepare_observation(
-            self.raw_frame(i), cfg.image_size, cfg.cameras if cfg.images else (), self.env_dim
+            self._raw(d, e, t, int(a)), cfg.image_size, cfg.cameras if cfg.images else (), self.env_dim
         )
         traj_col = ds.column(C.TRAJECTORY_STATE)
         s = self.strides[d]
