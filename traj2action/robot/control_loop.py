@@ -204,6 +204,7 @@ class _Episode:
         self.steps: list[dict[str, Any]] = []
         self.next_tick = time.monotonic()
         self.pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self.safety = getattr(robot, "safety", None) or SafetyConfig()  # checks the policy's own commands
 
     # -- robot IO, with errors turned into stop reasons
     def observe(self, render: bool) -> dict[str, Any]:
@@ -234,8 +235,7 @@ class _Episode:
         try:
             # The policy's own command is checked (shape, finite, step sizes, gripper within
             # max_gripper_command) before the hysteresis turns any number into +-1: 50 is unsafe, not "close".
-            safety = getattr(self.robot, "safety", None) or SafetyConfig()
-            action = check_action(commanded, safety, policy_command=True)
+            action = check_action(commanded, self.safety, policy_command=True)
             action[6] = self.gripper(action[6])
             sent = np.asarray(self.robot.send_action(action), dtype=np.float64)
         except SafetyStop as e:
@@ -266,20 +266,32 @@ class _Episode:
                 return self.policy_fn(obs)
             except Exception as e:
                 raise _Stop(POLICY_ERROR, f"{type(e).__name__}: {e}") from e
+        first_wait = cfg.policy_timeout_s if cfg.policy_timeout_s is not None else cfg.policy_giveup_s
+        return self._await(obs, first_wait, self._hold)[0]
+
+    def _hold(self, _period: int) -> None:
+        self.send(self.hold_action(), hold=True, chunk=None)
+
+    def _await(
+        self, obs: dict[str, Any], first_wait: float | None, each_period: Callable[[int], None]
+    ) -> tuple[Mapping[str, Any], int]:
+        """Run the policy on ``obs`` in the worker thread; after ``first_wait`` s, call ``each_period(n)``
+        (which sends one paced command) until it answers. Returns the answer and the periods waited; past
+        ``policy_giveup_s`` the episode ends with ``policy_timeout``, a raising policy with ``policy_error``."""
         if self.pool is None:
             self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy")
         future = self.pool.submit(self.policy_fn, obs)
-        start = time.monotonic()
-        first_wait = cfg.policy_timeout_s if cfg.policy_timeout_s is not None else cfg.policy_giveup_s
+        start, n, giveup = time.monotonic(), 0, self.cfg.policy_giveup_s
         try:
-            done = concurrent.futures.wait([future], timeout=first_wait).done
+            done = concurrent.futures.wait([future], timeout=first_wait).done if first_wait else future.done()
             while not done:
-                if cfg.policy_giveup_s is not None and time.monotonic() - start >= cfg.policy_giveup_s:
+                if giveup is not None and time.monotonic() - start >= giveup:
                     future.cancel()
-                    raise _Stop(POLICY_TIMEOUT, f"policy gave no answer within {cfg.policy_giveup_s} s")
-                self.send(self.hold_action(), hold=True, chunk=None)
-                done = concurrent.futures.wait([future], timeout=0).done
-            return future.result()
+                    raise _Stop(POLICY_TIMEOUT, f"policy gave no answer within {giveup} s")
+                each_period(n)
+                n += 1
+                done = future.done()
+            return future.result(), n
         except _Stop:
             raise
         except Exception as e:
@@ -333,12 +345,9 @@ class _Episode:
             if self.cfg.mode == "rtc" and index is not None:
                 # Guided over what the current chunk would still have executed: the committed steps and
                 # the rest of one execution horizon (its plan further out is stale, and slows the new one).
-                prefix = running[: max(s, self._expected_delay())]
-                obs = {
-                    **obs,
-                    C.RTC_ACTION_PREFIX: prefix,
-                    C.RTC_DELAY: min(self._expected_delay(), len(prefix)),
-                }
+                delay = self._expected_delay()
+                prefix = running[: max(s, delay)]
+                obs = {**obs, C.RTC_ACTION_PREFIX: prefix, C.RTC_DELAY: min(delay, len(prefix))}
                 if self.chunks[index].trajectory is not None:
                     obs[C.RTC_TRAJECTORY_PREFIX] = self.chunks[index].trajectory[k : k + len(prefix)]
             t0, state = time.monotonic(), self.states[-1]
@@ -365,28 +374,14 @@ class _Episode:
             if n < len(running):
                 self.send(running[n], hold=False, chunk=index)
             else:
-                self.send(self.hold_action(), hold=True, chunk=None)
+                self._hold(n)
 
         if not self.cfg.realtime:
             out = self.predict(obs)
             for n in range(self.cfg.inference_delay_steps):
                 send_next(n)
             return out, self.cfg.inference_delay_steps
-        if self.pool is None:
-            self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy")
-        future = self.pool.submit(self.policy_fn, obs)
-        start, n = time.monotonic(), 0
-        while not future.done():
-            giveup = self.cfg.policy_giveup_s
-            if giveup is not None and time.monotonic() - start >= giveup:
-                future.cancel()
-                raise _Stop(POLICY_TIMEOUT, f"policy gave no answer within {giveup} s")
-            send_next(n)  # paced: one action per control period
-            n += 1
-        try:
-            return future.result(), n
-        except Exception as e:
-            raise _Stop(POLICY_ERROR, f"{type(e).__name__}: {e}") from e
+        return self._await(obs, None, send_next)  # paced: one action per control period
 
     def finish(self, reason: str) -> None:
         """Leave the robot still after an abnormal stop (best effort: it may be the robot that failed)."""
