@@ -74,21 +74,23 @@ def write_json_atomic(path: Path, data: Any, indent: int = 2) -> None:
         tmp.write_text(json.dumps(data, indent=indent, ensure_ascii=False) + "\n")
 
 
-def read_json(path: Path, what: str = "JSON file") -> Any:
+def read_json(path: Path, what: str = "JSON file", error: type[Exception] = FileFormatError) -> Any:
+    """The JSON in ``path``; a missing or unreadable file raises ``error`` (one message argument; the
+    caller's own error type, e.g. CheckpointError) naming the file and what it should have been."""
     path = Path(path)
     if not path.is_file():
-        raise FileFormatError(f"{path}: {what} is missing")
+        raise error(f"{path}: {what} is missing")
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise FileFormatError(f"{path}: {what} is not valid JSON ({e}); damaged or half-written?") from None
+        raise error(f"{path}: {what} is not valid JSON ({e}); damaged or half-written?") from None
 
 
-def read_json_object(path: Path, what: str = "JSON file") -> dict[str, Any]:
+def read_json_object(path: Path, what: str = "JSON file", error: type[Exception] = FileFormatError) -> dict:
     """:func:`read_json` of a file that must hold a JSON object (a list or a number is damage too)."""
-    data = read_json(path, what)
+    data = read_json(path, what, error)
     if not isinstance(data, dict):
-        raise FileFormatError(f"{path}: {what} must be a JSON object, got a {type(data).__name__}")
+        raise error(f"{path}: {what} must be a JSON object, got a {type(data).__name__}")
     return data
 
 

@@ -11,7 +11,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from traj2action.files import FileFormatError, read_json_object
+from traj2action.files import read_json_object
 
 from .camera import CalibrationError
 
@@ -75,10 +75,7 @@ def save_board(path: str | Path, board: TagBoard) -> Path:
 
 def load_board(path: str | Path) -> TagBoard:
     path = Path(path)
-    try:
-        data = read_json_object(path, "board file")
-    except FileFormatError as e:
-        raise CalibrationError(str(e)) from None
+    data = read_json_object(path, "board file", CalibrationError)
     family = data.get("family", "tag36h11")
     if family not in FAMILIES:
         raise CalibrationError(

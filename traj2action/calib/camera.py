@@ -11,7 +11,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from traj2action.files import FileFormatError, read_json_object
+from traj2action.files import read_json_object
 
 CALIBRATION_FORMAT = "traj2action-calibration"
 CALIBRATION_VERSION = 1
@@ -131,10 +131,7 @@ def save_calibration(
 def load_calibration(path: str | Path) -> dict[str, Camera]:
     """Calibration file -> camera name -> :class:`Camera`."""
     path = Path(path)
-    try:
-        data = read_json_object(path, "calibration file")
-    except FileFormatError as e:
-        raise CalibrationError(str(e)) from None
+    data = read_json_object(path, "calibration file", CalibrationError)
     if data.get("format") != CALIBRATION_FORMAT:
         raise CalibrationError(
             f"{path}: field 'format' must be {CALIBRATION_FORMAT!r}, got {data.get('format')!r}"

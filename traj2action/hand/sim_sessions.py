@@ -15,7 +15,7 @@ import numpy as np
 
 from traj2action import constants as C
 from traj2action.calib.camera import CalibrationError, Camera
-from traj2action.files import FileFormatError, read_json_object
+from traj2action.files import read_json_object
 
 from .mano import MEDIAPIPE_TO_MANO21
 from .session import SessionMeta, SessionWriter
@@ -29,10 +29,7 @@ def calibration_from_sim(dataset_root: str | Path) -> dict[str, Camera]:
     path = Path(dataset_root) / CAMERAS_META
     if not path.exists():
         raise CalibrationError(f"{path}: not found (is this a simulated human dataset?)")
-    try:
-        data = read_json_object(path, "simulated camera file")
-    except FileFormatError as e:
-        raise CalibrationError(str(e)) from None
+    data = read_json_object(path, "simulated camera file", CalibrationError)
     out = {}
     for name, c in data["cameras"].items():
         try:

@@ -15,7 +15,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from traj2action.config import ConfigError, diff, from_dict, to_dict
-from traj2action.files import FileFormatError, atomic_write, read_json, read_json_object
+from traj2action.files import atomic_write, read_json, read_json_object
 from traj2action.model.config import ModelConfig
 from traj2action.model.policy import InputError, Traj2ActionPolicy
 from traj2action.model.tokenizer import TOKENIZER_DIR
@@ -51,10 +51,7 @@ def read_config(directory: str | Path) -> ModelConfig:
     path = Path(directory) / CONFIG
     if not path.is_file():
         raise CheckpointError(f"{path} not found: not a traj2action checkpoint")
-    try:
-        meta = read_json_object(path, "checkpoint config")
-    except FileFormatError as e:
-        raise CheckpointError(str(e)) from None
+    meta = read_json_object(path, "checkpoint config", CheckpointError)
     if meta.get("format") != FORMAT or "model" not in meta:
         raise CheckpointError(f"{path} is not a {FORMAT} config")
     if meta.get("format_version", 0) > FORMAT_VERSION:
@@ -84,10 +81,7 @@ def load_pretrained(
     stats_path = root / STATS
     if not stats_path.is_file():
         raise CheckpointError(f"{stats_path} not found: a checkpoint carries its normalisation stats")
-    try:
-        stats = read_json(stats_path, "normalisation stats")
-    except FileFormatError as e:
-        raise CheckpointError(str(e)) from None
+    stats = read_json(stats_path, "normalisation stats", CheckpointError)
     weights = root / WEIGHTS
     if not weights.is_file():
         raise CheckpointError(f"{weights} not found")
