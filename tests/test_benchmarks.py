@@ -18,10 +18,9 @@ def test_gpu_smoke_self_check_on_cpu_prints_its_figures(capsys):
     assert out["latency_ratio_traj2action_over_baseline"] > 0
 
 
-def test_gpu_smoke_without_a_gpu_says_so():
+def test_gpu_smoke_without_a_gpu_says_so(monkeypatch):
     import torch
 
-    if torch.cuda.is_available():
-        pytest.skip("a GPU is visible")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # the same on a machine with a GPU
     with pytest.raises(SystemExit, match="no CUDA device"):
         main(["bench", "gpu_smoke"])

@@ -348,13 +348,18 @@ def test_wrong_feature_shape_on_disk(good):
         Dataset(good).episode(0)
 
 
-def test_nan_on_disk(good):
-    p = good / "data/chunk-000/file-000.parquet"
+def _set_action_on_disk(root, row, dim, value):
+    """Overwrite one action value in the dataset's first data file, as damage would."""
+    p = root / "data/chunk-000/file-000.parquet"
     t = pq.read_table(p)
     act = np.stack(t.column(C.ACTION).to_pylist()).astype(np.float32)
-    act[20, 3] = np.inf
+    act[row, dim] = value
     t = t.set_column(t.column_names.index(C.ACTION), C.ACTION, numpy_to_arrow(act, "float32", [7]))
     pq.write_table(t, p)
+
+
+def test_nan_on_disk(good):
+    _set_action_on_disk(good, 20, 3, np.inf)
     with pytest.raises(
         DatasetError, match=r"file-000.parquet: field 'action': NaN or inf at row 20 \(episode 1\)"
     ):
@@ -477,12 +482,7 @@ def test_a_declared_dtype_that_would_zero_the_values_is_refused(good):
 
 
 def test_absurd_physical_values_are_refused(good):
-    p = good / "data/chunk-000/file-000.parquet"
-    t = pq.read_table(p)
-    act = np.stack(t.column(C.ACTION).to_pylist()).astype(np.float32)
-    act[5, 0] = 1e30
-    t = t.set_column(t.column_names.index(C.ACTION), C.ACTION, numpy_to_arrow(act, "float32", [7]))
-    pq.write_table(t, p)
+    _set_action_on_disk(good, 5, 0, 1e30)
     with pytest.raises(DatasetError, match=r"field 'action': \|value\| > 10000 at row 5 \(episode 0\)"):
         Dataset(good).column(C.ACTION)
 
