@@ -59,7 +59,6 @@ class FrameCache:
 
 
 PHYSICAL = (C.STATE, C.ACTION, C.TRAJECTORY_STATE, C.ENVIRONMENT_STATE)  # checked against C.MAX_PHYSICAL
-MAX_PHYSICAL = C.MAX_PHYSICAL
 
 
 class Dataset:
@@ -374,13 +373,13 @@ class Dataset:
                     bad = np.flatnonzero(~np.isfinite(arr.reshape(len(arr), -1)).all(1))[0]
                     row = int(take_np[bad])
                     raise DatasetError(path, k, f"NaN or inf at row {row} (episode {int(ep_col[row])})")
-                if k in PHYSICAL and len(arr) and np.abs(arr).max() > MAX_PHYSICAL:
-                    bad = np.flatnonzero((np.abs(arr.reshape(len(arr), -1)) > MAX_PHYSICAL).any(1))[0]
+                if k in PHYSICAL and len(arr) and np.abs(arr).max() > C.MAX_PHYSICAL:
+                    bad = np.flatnonzero((np.abs(arr.reshape(len(arr), -1)) > C.MAX_PHYSICAL).any(1))[0]
                     row = int(take_np[bad])
                     raise DatasetError(
                         path,
                         k,
-                        f"|value| > {MAX_PHYSICAL:g} at row {row} (episode {int(ep_col[row])}): not metres or "
+                        f"|value| > {C.MAX_PHYSICAL:g} at row {row} (episode {int(ep_col[row])}): not metres or "
                         "radians; a damaged or foreign file",
                     )
                 parts[k].append(arr)
