@@ -98,6 +98,22 @@ def _stamps(root):
     return {str(p): p.stat().st_mtime_ns for p in sorted(root.rglob("*")) if p.name in kept}
 
 
+def _generated_data(data_root, spec):
+    """Generated stand-ins (no simulation) for the run's datasets, marked finished where the pipeline looks:
+    the refusals below read run records, not motion."""
+    from traj2action.data.synthetic import write_synthetic
+    from traj2action.experiments.pipeline import mark_collected
+    from traj2action.train.config import TRAIN_PRESETS
+
+    env_dim = TRAIN_PRESETS[spec.preset].model.environment_state_dim or None
+    for d in (*spec.robot, *spec.human):
+        out = data_root / d.name
+        write_synthetic(
+            out, d.embodiment, 2, 30, d.image_size, tasks=(d.task,), environment_state_dim=env_dim
+        )
+        mark_collected(out, d, 0.0)
+
+
 def test_a_run_dir_of_another_command_is_refused_not_reused(tmp_path):
     import dataclasses
 
@@ -107,6 +123,7 @@ def test_a_run_dir_of_another_command_is_refused_not_reused(tmp_path):
     from traj2action.experiments.suites import suite_runs
 
     spec = suite_runs("zero-shot", "tiny")[0]
+    _generated_data(tmp_path / "data", spec)
     run = ensure_trained(tmp_path / "runs", tmp_path / "data", spec, progress=False)
     assert ensure_trained(tmp_path / "runs", tmp_path / "data", spec, progress=False) == run
     longer = dataclasses.replace(spec, steps=spec.steps + 2)
@@ -119,7 +136,9 @@ def test_a_run_dir_of_another_command_is_refused_not_reused(tmp_path):
 
 def test_cli_refuses_a_run_dir_of_another_command_without_a_traceback(tmp_path, capsys):
     from traj2action.cli.main import main
+    from traj2action.experiments.suites import suite_runs
 
+    _generated_data(tmp_path / "data", suite_runs("zero-shot", "tiny")[0])
     run = tmp_path / "zero-shot" / "runs" / "zs_baseline"
     run.mkdir(parents=True)
     (run / "run.json").write_text('{"command": "traj2action train --steps 1"}')

@@ -78,6 +78,15 @@ class Same(torch.utils.data.Dataset):
         return self.sample
 
 
+def _noise(cfg, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fixed flow noise for ``n`` samples: (n, H, max_action_dim), (n, H, max_trajectory_dim)."""
+    g = torch.Generator().manual_seed(0)
+    return (
+        torch.randn(n, cfg.chunk, cfg.max_action_dim, generator=g),
+        torch.randn(n, cfg.chunk, cfg.max_trajectory_dim, generator=g),
+    )
+
+
 def _samples(data, policy, *keys):
     return dg.open_samples([data[k] for k in keys], policy.cfg)
 
@@ -89,7 +98,7 @@ def test_own_euler_loop_in_plan_mode_is_sample(data):
     policy = load_policy(resolve_checkpoint(data["run"])).eval()
     samples = _samples(data, policy, "held_out")
     batch = torch.utils.data.default_collate([samples[i] for i in range(0, 12, 3)])
-    na, nt = dg._noise(policy.cfg, 4, 0, torch.device("cpu"))
+    na, nt = _noise(policy.cfg, 4)
     ref = policy.sample(batch, noise={"action": na, "trajectory": nt})
     own = dg.sample_with_trajectory(policy, batch, na, nt, "plan")
     torch.testing.assert_close(own["action"], ref["action"], atol=1e-4, rtol=1e-4)
@@ -145,7 +154,7 @@ def test_swapping_identical_samples_gives_zero_sensitivity(data):
             assert s["rms_velocity"] > 0
     # distinct samples: both swaps move the velocity of the random-weight model
     batch = torch.utils.data.default_collate([base[i] for i in (0, 9, 17, 30)])
-    na, nt = dg._noise(policy.cfg, 1, 0, torch.device("cpu"))
+    na, nt = _noise(policy.cfg, 1)
     with torch.no_grad():
         s = dg.sensitivity(policy, batch, 0.5, na, nt)
     assert (s["dv_observation_ms"] > 0).all() and (s["dv_trajectory_ms"] > 0).all()

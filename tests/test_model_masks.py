@@ -9,7 +9,6 @@ import torch
 from traj2action import constants as C
 from traj2action.config import override
 from traj2action.model import MODEL_PRESETS, build_policy, synthetic_batch, unit_stats
-from traj2action.model.backbone import mot_forward
 from traj2action.model.masks import S_TRAJ, A, P, S, T, attention_mask, block_table, positions
 
 # Row attends column, P S' T S A — written out independently of the implementation.
@@ -127,23 +126,6 @@ def test_gradients_follow_the_mask():
     assert not g_img[0].any()  # the masked sample's action rows do not see its images
     (g_img,) = torch.autograd.grad(v_act[1].sum(), [img])
     assert g_img[1].abs().sum() > 0
-
-
-def test_prefix_outputs_never_depend_on_the_suffix():
-    policy, cfg = _policy()
-    obs = synthetic_batch(cfg, 2)
-    prefix, prefix_valid = policy.embed_prefix(obs)
-    blocks, valid = policy._layout(prefix_valid)
-    mask = attention_mask(blocks, valid, policy.table)
-    outs = []
-    for seed in (0, 1):
-        x_act, x_traj, t = _noisy(cfg, 2, seed)
-        state, traj_state = policy._states(dict(obs, **{C.STATE: obs[C.STATE] + seed}))
-        suffix = policy._suffix(state, traj_state, x_act, x_traj, t)
-        out, _ = mot_forward(policy._stacks(), [prefix, *suffix], mask, positions(valid))
-        outs.append(out)
-    assert torch.allclose(outs[0][0], outs[1][0], atol=1e-6)
-    assert not torch.allclose(outs[0][2], outs[1][2], atol=1e-3)
 
 
 def test_random_mask_is_per_sample_in_training_only_and_per_batch_by_option():

@@ -170,6 +170,8 @@ def test_naive_cotrain_labels_human_rows_with_trajectory_deltas():
 
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_cached_sampling_equals_uncached_and_noise_makes_it_deterministic(variant):
+    """The cached prefix is computed without any suffix, the uncached pass with it: their equality is the
+    proof, through the network, that the prefix never reads the suffix."""
     policy, cfg = _policy(variant)
     policy.eval()
     obs = synthetic_batch(cfg, 2)

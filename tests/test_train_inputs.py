@@ -4,14 +4,23 @@ import pytest
 
 from traj2action.cli.main import main
 from traj2action.data import DatasetWriter, robot_features
-from traj2action.sim.collection import collect
+from traj2action.data.synthetic import write_synthetic
 
 
 @pytest.fixture(scope="module")
 def sim_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("inputs")
-    collect("pwb", "robot", 1, root / "robot", seed=0, image_size=32, progress=False)
-    collect("pwb", "human", 1, root / "human", seed=1, image_size=32, progress=False)
+    # Generated datasets (no simulation): refusals depend on the datasets' metadata, not on their motion.
+    for embodiment, seed in (("robot", 0), ("human", 1)):
+        write_synthetic(
+            root / embodiment,
+            embodiment,
+            episodes=1,
+            length=40,
+            image_size=32,
+            environment_state_dim=7,
+            seed=seed,
+        )
     with DatasetWriter.create(root / "empty", fps=30, embodiment="robot", features=robot_features(32)):
         pass
     return root

@@ -97,9 +97,17 @@ def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Pa
         progress=progress,
         **kwargs,
     )
-    done = {**to_dict(spec), "sim_version": SIM_VERSION, "wall_s": time.monotonic() - t0}
-    (out / DONE).write_text(json.dumps(done, indent=2) + "\n")
+    mark_collected(out, spec, time.monotonic() - t0)
     return out
+
+
+def mark_collected(out: Path, spec: DataSpec, wall_s: float) -> None:
+    """Record ``out`` as the finished dataset of ``spec`` under this simulation (``ensure_dataset`` reuses it
+    from then on; tests mark generated datasets the same way)."""
+    from traj2action.sim.collection import SIM_VERSION
+
+    done = {**to_dict(spec), "sim_version": SIM_VERSION, "wall_s": wall_s}
+    (Path(out) / DONE).write_text(json.dumps(done, indent=2) + "\n")
 
 
 def train_command(spec: RunSpec, robot: Sequence[Path], human: Sequence[Path], out: Path) -> list[str]:
