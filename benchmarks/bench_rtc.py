@@ -20,12 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
+from traj2action.robot.control_loop import MODES
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, required=True, help="run folder or checkpoint")
     parser.add_argument("--task", default="pwb")
     parser.add_argument("--trials", type=int, default=10, help="trials per cell (docs quote 50)")
-    parser.add_argument("--modes", nargs="+", default=["sync", "async", "rtc"])
+    parser.add_argument("--modes", nargs="+", choices=MODES, default=["sync", "async", "rtc"])
     parser.add_argument("--delays-ms", nargs="+", type=float, default=[0.0, 100.0, 300.0])
     parser.add_argument("--split", default="eval")
     parser.add_argument("--repeats", type=int, default=10, help="timed server requests per kind")

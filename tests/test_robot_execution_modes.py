@@ -1,4 +1,4 @@
-"""The control loop's execution modes (sync, async, rtc) with simulated and real inference delay, and
+"""The control loop's execution modes (sync, async, rtc, temporal-ensemble) with simulated and real inference delay, and
 real-time chunking's guided sampling (model.rtc)."""
 
 import threading
@@ -81,7 +81,8 @@ def test_async_and_rtc_never_idle_after_the_first_chunk_and_switch_where_the_new
         assert all(C.RTC_ACTION_PREFIX not in o for o in seen)
 
 
-def test_realtime_async_sends_one_command_per_period_while_the_policy_thinks():
+@pytest.mark.parametrize("mode", ["async", "temporal-ensemble"])
+def test_realtime_async_sends_one_command_per_period_while_the_policy_thinks(mode):
     """Inference (60 ms) shorter than what the chunk has left (8 steps of 20 ms): no hold after the first
     chunk, and the commands keep the control period."""
     calls = []
@@ -91,7 +92,7 @@ def test_realtime_async_sends_one_command_per_period_while_the_policy_thinks():
         time.sleep(0.06)
         return numbered_policy()(obs)
 
-    rec = L.run_episode(KinematicRobot(), slow, control_hz=50, execute_steps=4, max_steps=40, mode="async")
+    rec = L.run_episode(KinematicRobot(), slow, control_hz=50, execute_steps=4, max_steps=40, mode=mode)
     holds = [s["hold"] for s in rec.steps]
     first = holds.index(False)
     assert not any(holds[first:]) and len(calls) >= 4
@@ -132,9 +133,47 @@ def test_a_stop_or_a_policy_error_during_async_inference_ends_cleanly():
     assert rec.stop_reason == L.POLICY_ERROR and "model exploded" in rec.error
 
 
+def test_temporal_ensemble_averages_every_chunk_that_covers_a_step():
+    """Delay 2: chunk n is requested at step 2n and predicts from there; step t's command is the mean of
+    chunks 0..t//2 (those started by t) weighted exp(-decay * i), oldest first; no hold after the first."""
+    decay, d = 0.5, 2
+    rec = L.run_episode(
+        KinematicRobot(),
+        numbered_policy([]),
+        max_steps=10,
+        realtime=False,
+        mode="temporal-ensemble",
+        inference_delay_steps=d,
+        ensemble_decay=decay,
+    )
+    holds = [st["hold"] for st in rec.steps]
+    assert holds == [True] * d + [False] * 8
+    assert [c.step for c in rec.chunks] == [0, 2, 4, 6, 8]
+    for t in range(d, 10):
+        n = np.arange(t // d)  # chunks 0 .. t//d - 1 have arrived by step t
+        w = np.exp(-decay * n)
+        x = 0.001 * (n + 1)  # chunk n's +x
+        yaw = 0.001 * (t - d * n)  # chunk n's step index at t
+        np.testing.assert_allclose(rec.sent[t, 0], (w * x).sum() / w.sum(), atol=1e-12)
+        np.testing.assert_allclose(rec.sent[t, 5], (w * yaw).sum() / w.sum(), atol=1e-12)
+        assert rec.steps[t]["chunk"] == n[-1]
+    a, newest = L.ensemble_action(rec.chunks, 1000, decay)
+    assert a is None and newest is None  # no chunk reaches that far
+
+
+def test_temporal_ensemble_without_delay_asks_for_a_chunk_every_step():
+    rec = L.run_episode(
+        KinematicRobot(), numbered_policy(), max_steps=6, realtime=False, mode="temporal-ensemble"
+    )
+    assert [c.step for c in rec.chunks] == list(range(6)) and not any(s["hold"] for s in rec.steps)
+    np.testing.assert_allclose(rec.sent[0, 0], 0.001)  # step 0: chunk 0 alone
+
+
 def test_bad_modes_are_refused():
     with pytest.raises(ValueError, match="mode"):
         L.run_episode(KinematicRobot(), numbered_policy(), mode="fast", realtime=False)
+    with pytest.raises(ValueError, match="ensemble_decay"):
+        L.run_episode(KinematicRobot(), numbered_policy(), ensemble_decay=float("nan"), realtime=False)
 
 
 # ---------------------------------------------------------------------------------------------- guidance

@@ -10,6 +10,8 @@ import argparse
 import json
 from pathlib import Path
 
+from traj2action.robot.control_loop import MODES
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a checkpoint in simulation", description=__doc__)
@@ -32,9 +34,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--execute-steps", type=int, default=10, help="actions executed per predicted chunk")
     p.add_argument(
         "--mode",
-        choices=("sync", "async", "rtc"),
+        choices=MODES,
         default="sync",
-        help="sync: hold while the policy thinks; async: keep executing; rtc: async + guided seams",
+        help="sync: hold while the policy thinks; async: keep executing; rtc: async + guided seams; "
+        "temporal-ensemble: ACT's averaged chunks",
     )
     p.add_argument(
         "--inference-delay-ms",

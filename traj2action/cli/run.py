@@ -14,6 +14,8 @@ import os
 import sys
 from pathlib import Path
 
+from traj2action.robot.control_loop import MODES
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run a robot from a remote policy server", description=__doc__)
@@ -31,9 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--execute-steps", type=int, default=10)
     p.add_argument(
         "--mode",
-        choices=("sync", "async", "rtc"),
+        choices=MODES,
         default="sync",
-        help="sync: hold while the policy thinks; async: keep executing; rtc: async + guided seams",
+        help="sync: hold while the policy thinks; async: keep executing; rtc: async + guided seams; "
+        "temporal-ensemble: ACT's averaged chunks",
     )
     p.add_argument("--max-steps", type=int, default=600)
     p.add_argument("--policy-timeout", type=float, default=1.0, help="s before the robot holds still")

@@ -39,7 +39,7 @@ class EvalConfig:
     # pose, which the scripted demonstrations never start from.
     start: Literal["random", "home"] = "random"
     execute_steps: int = 10  # actions executed from each predicted chunk
-    mode: str = "sync"  # the control loop's execution mode: sync, async or rtc (robot.control_loop)
+    mode: str = "sync"  # the control loop's execution mode (robot.control_loop.MODES)
     # Simulated inference delay: the simulation advances this long (rounded up to control periods) while the
     # policy thinks, and the policy sees the observation from when it started.
     inference_delay_ms: float = 0.0

@@ -15,6 +15,10 @@ Execution modes (``LoopConfig.mode``; docs/deployment.md):
   exactly on the ``d`` actions already committed (real-time chunking, ``model.rtc``); the observation
   carries the previous chunk as ``C.RTC_ACTION_PREFIX`` / ``C.RTC_TRAJECTORY_PREFIX`` and the delay
   as ``C.RTC_DELAY``, which a policy that does not know them ignores.
+- ``temporal-ensemble`` (ACT's, Zhao et al. 2023; a baseline): a new chunk is requested as soon as the last
+  one arrives, and every command is the weighted mean of what all chunks that cover the step predicted for
+  it, weight ``exp(-ensemble_decay * i)`` for the i-th oldest (the oldest counts most); while the policy
+  thinks the robot executes the ensemble of the chunks it has. ``execute_steps`` is not used.
 
 Without pacing (simulation), ``inference_delay_steps`` simulates the delay: the world advances that many
 control periods while the policy thinks, and the policy sees the observation from when it started.
@@ -56,14 +60,15 @@ CAMERA_ERROR = "camera_error"
 _HOLD_AFTER = (STOPPED, UNSAFE_ACTION, POLICY_TIMEOUT, POLICY_ERROR, CAMERA_ERROR)
 
 
-MODES = ("sync", "async", "rtc")
+MODES = ("sync", "async", "rtc", "temporal-ensemble")
 
 
 @frozen
 class LoopConfig:
     control_hz: float = 30.0
     execute_steps: int = 10  # actions executed from each chunk before the next inference starts
-    mode: str = "sync"  # sync, async or rtc (module doc)
+    mode: str = "sync"  # sync, async, rtc or temporal-ensemble (module doc)
+    ensemble_decay: float = 0.01  # temporal-ensemble: weight exp(-decay * i) of the i-th oldest chunk (ACT's)
     # Simulated inference delay in control periods (realtime=False only; paced loops measure the real one).
     inference_delay_steps: int = 0
     max_steps: int = 600  # actions sent (hold steps included) before the episode is cut
@@ -304,6 +309,8 @@ class _Episode:
         self.next_tick = time.monotonic()
         if self.cfg.mode == "sync":
             self._run_sync(obs)
+        if self.cfg.mode == "temporal-ensemble":
+            self._run_ensembled(obs)
         self._run_overlapped(obs)
 
     def _new_chunk(self, out: Mapping[str, Any], state: np.ndarray, t0: float) -> tuple[int, np.ndarray]:
@@ -357,6 +364,35 @@ class _Episode:
             # was computed (none for the first chunk, whose inference the robot waited for).
             k = min(d, len(running), len(action))
 
+    def _run_ensembled(self, obs: dict[str, Any]) -> None:
+        """temporal-ensemble: one inference after another, each step's command averaged over the chunks."""
+        while True:
+            if self.stop.is_set():
+                raise _Stop(STOPPED)
+            if len(self.sent) >= self.cfg.max_steps:
+                raise _Stop(MAX_STEPS)
+            t0, state, step = time.monotonic(), self.states[-1], len(self.sent)
+
+            def send_ensembled(_n: int) -> None:
+                t = len(self.sent)
+                a, newest = ensemble_action(self.chunks, t, self.cfg.ensemble_decay)
+                if a is None:
+                    self._hold(_n)
+                else:
+                    self.send(a, hold=False, chunk=newest)
+
+            if self.cfg.realtime:
+                out, d = self._await(obs, None, send_ensembled)
+            else:
+                out, d = self.predict(obs), self.cfg.inference_delay_steps
+                for n in range(d):
+                    send_ensembled(n)
+            action, traj = _check_chunk(out)
+            self.chunks.append(Chunk(step, state, action, traj, time.monotonic() - t0))
+            if d == 0:
+                send_ensembled(0)  # the chunk answered within the period: its first step runs now
+            obs = self.observe(render=True)
+
     def _expected_delay(self) -> int:
         """Control periods the next inference will take: the simulated delay, or the last measured one."""
         if not self.cfg.realtime:
@@ -392,6 +428,19 @@ class _Episode:
                 self.robot.send_action(self.hold_action())
 
 
+def ensemble_action(chunks: list[Chunk], t: int, decay: float) -> tuple[np.ndarray | None, int | None]:
+    """ACT's temporal ensemble at loop step ``t``: the weighted mean (7,) of what every chunk that covers
+    ``t`` predicted for it (chunk ``c`` predicts step ``c.step + j`` as ``c.action[j]``), weight
+    ``exp(-decay * i)`` for the i-th oldest; and the newest contributing chunk's index. (None, None) if no
+    chunk covers ``t``."""
+    covering = [(i, c.action[t - c.step]) for i, c in enumerate(chunks) if 0 <= t - c.step < len(c.action)]
+    if not covering:
+        return None, None
+    w = np.exp(-decay * np.arange(len(covering)))
+    a = np.stack([a for _, a in covering])  # (n, 7), oldest first
+    return (w[:, None] * a).sum(0) / w.sum(), covering[-1][0]
+
+
 def run_episode(
     robot: Robot,
     policy_fn: PolicyFn,
@@ -411,8 +460,10 @@ def run_episode(
     cfg = dataclasses.replace(config or LoopConfig(), **overrides)
     if cfg.execute_steps < 1 or cfg.max_steps < 1 or cfg.control_hz <= 0:
         raise ValueError(f"execute_steps, max_steps and control_hz must be positive, got {cfg}")
-    if cfg.mode not in MODES or cfg.inference_delay_steps < 0:
-        raise ValueError(f"mode must be one of {MODES} and inference_delay_steps >= 0, got {cfg}")
+    if cfg.mode not in MODES or cfg.inference_delay_steps < 0 or not cfg.ensemble_decay >= 0:
+        raise ValueError(
+            f"mode must be one of {MODES}, inference_delay_steps and ensemble_decay >= 0, got {cfg}"
+        )
     episode = _Episode(robot, policy_fn, cfg, task, stop)
     start = time.monotonic()
     try:
