@@ -224,3 +224,30 @@ def test_seeds_are_pooled_over_their_trials():
     assert p["score"] == 0.5 and p["trials"] == 8 and p["seed_scores"] == [0.75, 0.25]
     assert p["seed_spread"] == 0.5 and tuple(p["ci95"]) == wilson_interval(4, 8)
     assert "75 / 25" in pooled_table([p])
+
+
+def test_a_suite_on_ray_equals_the_serial_run(tmp_path):
+    """The runs of a suite as parallel Ray jobs (each one thread): the same checkpoints and scores."""
+    pytest.importorskip("ray", reason="the [ray] extra is not installed")
+    import filecmp
+
+    import torch
+
+    from traj2action.parallel import EngineConfig
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the Ray jobs' thread budget
+    try:
+        serial = run_suite("zero-shot", tmp_path / "a", "tiny", progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    ray = run_suite(
+        "zero-shot", tmp_path / "b", "tiny", progress=False, engine=EngineConfig(engine="ray", workers=2)
+    )
+    assert [(r["run"], r["score"]) for r in ray["rows"]] == [(r["run"], r["score"]) for r in serial["rows"]]
+    for name in ("zs_baseline", "zs_traj_human"):
+        a, b = (
+            sorted((root / "zero-shot" / "runs" / name).rglob("model.safetensors"))
+            for root in (tmp_path / "a", tmp_path / "b")
+        )
+        assert a and all(filecmp.cmp(x, y, shallow=False) for x, y in zip(a, b, strict=True))

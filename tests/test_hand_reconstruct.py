@@ -6,7 +6,7 @@ import pytest
 from traj2action import constants as C
 from traj2action.calib import save_calibration
 from traj2action.cli.main import main
-from traj2action.hand.detect import DetectorConfig, MediaPipeDetector, pick_hand
+from traj2action.hand.detect import DetectorConfig, MediaPipeDetector, labels_mirrored, pick_hand
 from traj2action.hand.mano import MEDIAPIPE_TO_MANO21, ManoLayer, load_mano
 from traj2action.hand.reconstruct import (
     INTERPOLATED,
@@ -112,10 +112,13 @@ def test_mediapipe_model_missing_is_a_clear_error(tmp_path):
         MediaPipeDetector(DetectorConfig(model_path=str(tmp_path / "nope.task")))
 
 
-def test_pick_hand_undoes_mirroring():
+def test_pick_hand_undoes_each_interfaces_labelling():
     uv = np.zeros((21, 2))
     hands = [("Left", 0.9, uv), ("Right", 0.95, uv + 1)]
-    score, got = pick_hand(hands, "right", mirrored=False)  # MediaPipe's "Left" is a real right hand
+    # The legacy solution assumes selfie images: on an unmirrored image its "Left" is a real right hand.
+    score, got = pick_hand(hands, "right", labels_mirrored("legacy", images_mirrored=False))
     assert score == 0.9 and np.all(got == 0)
-    assert pick_hand(hands, "right", mirrored=True)[0] == 0.95
-    assert pick_hand([("Left", 0.9, uv)], "left", mirrored=False) is None
+    # The Tasks API labels what it sees: its "Right" is the right hand, unless the image is mirrored.
+    assert pick_hand(hands, "right", labels_mirrored("tasks", images_mirrored=False))[0] == 0.95
+    assert pick_hand(hands, "right", labels_mirrored("tasks", images_mirrored=True))[0] == 0.9
+    assert pick_hand([("Left", 0.9, uv)], "left", labels_mirrored("legacy", False)) is None

@@ -3,6 +3,8 @@
 Suites: select (choose the scale on validation configurations), main, scaling, substitution, fps,
 zero-shot, fidelity. Finished runs are skipped and unfinished ones resumed,
 so a suite can be completed over several sittings; ``--only`` runs a subset, ``--list`` shows the runs.
+``--workers N`` (a local Ray) or ``--address`` (a cluster) runs the independent runs in parallel, each
+with its own thread budget (``--threads``); the default runs them one after another here.
 """
 
 from __future__ import annotations
@@ -10,6 +12,8 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+
+from .common import add_engine_arguments, engine_config
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,6 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-docs", action="store_true", help="do not touch docs/results.md")
     p.add_argument("--list", action="store_true", help="list the suite's runs and exit")
     p.add_argument("--no-progress", action="store_true")
+    add_engine_arguments(p, "run", default="serial")
     p.set_defaults(func=_run)
 
 
@@ -46,6 +51,7 @@ def _run(args: argparse.Namespace) -> int:
         only=args.only,
         results_md=None if args.no_docs else args.results_md,
         progress=not args.no_progress,
+        engine=engine_config(args),
     )
     print((args.out / args.name / "table.md").read_text())
     print(

@@ -10,7 +10,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .pipeline import RunSpec, ensure_evaluated, ensure_trained, result_row
+from traj2action.errors import RunError
+from traj2action.parallel import EngineConfig, run_jobs
+
+from .pipeline import RunSpec, ensure_dataset, ensure_evaluated, ensure_trained, result_row
 from .suites import SCALES, suite_runs
 
 # The paper's reported figures (real-robot results and settings), shipped with the package so that a
@@ -219,6 +222,44 @@ def update_results_md(path: Path, suite: str, body: str) -> None:
     path.write_text(text)
 
 
+def run_cell(suite: str, spec: RunSpec, out: Path, paper: dict, progress: bool = False) -> dict[str, Any]:
+    """Train (or reuse) and evaluate one run of the suite; its results row. One job of the suite."""
+    runs = out.parent / spec.shared_with / "runs" if spec.shared_with else out / "runs"
+    run = ensure_trained(runs, out.parent / "data", spec, progress=progress)
+    report = ensure_evaluated(run, spec, progress=progress)
+    row = result_row(run, spec, report)
+    row["paper"] = paper_figure(suite, row, paper)
+    if suite == "substitution":
+        row["collect_reset_min"] = collection_minutes(run)
+    return row
+
+
+def _run_cells(suite, specs, out, paper, engine, progress) -> list[dict[str, Any]]:
+    """Every run's row, in the suite's order. In parallel, the shared datasets are collected first (once,
+    here), then each run is a job with its own thread budget; a failed run is reported with the others'."""
+    engine = engine or EngineConfig()
+    if engine.engine == "serial":
+        rows = []
+        for i, spec in enumerate(specs, 1):
+            print(f"[experiment {suite}] {i}/{len(specs)} {spec.name}", file=sys.stderr)
+            rows.append(run_cell(suite, spec, out, paper, progress))
+        return rows
+    for d in sorted({d for s in specs for d in (*s.robot, *s.human)}, key=lambda d: d.name):
+        ensure_dataset(out.parent / "data", d, progress)
+    rows: list[dict[str, Any] | None] = [None] * len(specs)
+    errors = []
+    jobs = [(suite, spec, out, paper) for spec in specs]
+    for i, row, error in run_jobs(run_cell, jobs, engine, desc=f"experiment {suite}", progress=progress):
+        if error is not None:
+            errors.append(f"{specs[i].name}: {error.splitlines()[0]}")
+        rows[i] = row
+    if errors:
+        raise RunError(
+            f"{len(errors)} of {len(specs)} runs failed (the others are kept): " + "; ".join(errors)
+        )
+    return rows
+
+
 def run_suite(
     suite: str,
     out: Path,
@@ -226,7 +267,11 @@ def run_suite(
     only: list[str] | None = None,
     results_md: Path | None = None,
     progress: bool = True,
+    engine: EngineConfig | None = None,
 ) -> dict[str, Any]:
+    """Train and evaluate the suite's runs (skipping finished ones), then write its results, table, plot
+    and docs section. ``engine``: where the runs go (``traj2action.parallel``; default: one after another
+    in this process)."""
     specs: list[RunSpec] = suite_runs(suite, scale)
     if only:
         unknown = sorted(set(only) - {s.name for s in specs})
@@ -236,17 +281,7 @@ def run_suite(
     out = Path(out) / suite
     paper = load_paper_reference()
     t0 = time.monotonic()
-    rows = []
-    for i, spec in enumerate(specs, 1):
-        print(f"[experiment {suite}] {i}/{len(specs)} {spec.name}", file=sys.stderr)
-        runs = out.parent / spec.shared_with / "runs" if spec.shared_with else out / "runs"
-        run = ensure_trained(runs, out.parent / "data", spec, progress=progress)
-        report = ensure_evaluated(run, spec, progress=progress)
-        row = result_row(run, spec, report)
-        row["paper"] = paper_figure(suite, row, paper)
-        if suite == "substitution":
-            row["collect_reset_min"] = collection_minutes(run)
-        rows.append(row)
+    rows = _run_cells(suite, specs, out, paper, engine, progress)
     pooled = pooled_rows(rows)
     result = {"suite": suite, "scale": scale, "scale_settings": SCALES[scale].__dict__, "rows": rows}
     result.update(pooled=pooled, wall_s=time.monotonic() - t0)

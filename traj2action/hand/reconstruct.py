@@ -246,6 +246,84 @@ def _write_report(path: Path, session: Session, cams: Sequence[Camera], fit: Fit
     )
 
 
+@dataclass(frozen=True)
+class SessionFit:
+    """One session's reconstruction before it is written: the fit, its keypoints (N, V, 21, 3), the
+    episode arrays (None if no frame could be fitted) and the summary entry (or the skip reason)."""
+
+    fit: FitResult
+    keypoints: np.ndarray
+    arrays: EpisodeArrays | None
+    summary: dict[str, Any]
+
+
+def fit_session(
+    session: Session,
+    cameras: Mapping[str, Camera],
+    layer: ManoLayer,
+    config: ReconstructConfig,
+    detector_factory: Callable[[str], HandDetector] | None = None,
+    progress: bool = False,
+) -> SessionFit:
+    """Keypoints, fit and episode arrays of one session: the work of one job of a corpus."""
+    cams = check_calibration(session, cameras)
+    kp = session_keypoints(session, config, detector_factory, progress)
+    fit = MultiViewFitter(layer, cams, config.fit).fit(kp, progress=progress)
+    if not fit.valid.any():
+        reason = {"session": str(session.root), "reason": "no frame has two usable views of the hand"}
+        return SessionFit(fit, kp, None, reason)
+    ok = fit.valid
+    summary = {
+        "session": str(session.root),
+        "frames": len(ok),
+        "fitted_frames": int(ok.sum()),
+        "gap_frames": int((~ok).sum()),
+        "median_reprojection_error_px": float(np.median(fit.reprojection_error_px[ok])),
+    }
+    return SessionFit(fit, kp, episode_arrays(fit, config.gap_fill), summary)
+
+
+def dataset_layout(
+    sessions: Sequence[Session], config: ReconstructConfig
+) -> tuple[float, tuple[int, int], bool]:
+    """(fps, stored image size (H, W), with an ego view) of the dataset the sessions make; sessions of
+    different frame rates cannot share one."""
+    if not sessions:
+        raise ValueError("no sessions to reconstruct")
+    fps = {s.meta.fps for s in sessions}
+    if len(fps) != 1:
+        raise ValueError(f"sessions have different frame rates {sorted(fps)}; one dataset has one fps")
+    first = sessions[0]
+    size = config.image_size or next(first.cameras[first.meta.left_camera].frames()).shape[:2]
+    return fps.pop(), tuple(size), first.meta.ego_camera is not None
+
+
+def open_writer(out: Path, fps: float, size: tuple[int, int], with_ego: bool, append: bool):
+    """The human dataset to write into: ``out`` extended (``append``) or created."""
+    from traj2action.data import DatasetWriter
+
+    if append and out.exists():
+        return DatasetWriter.open(out)
+    return DatasetWriter.create(out, fps=fps, embodiment="human", features=hand_features(size, with_ego))
+
+
+def write_session(
+    writer,
+    session: Session,
+    cameras: Mapping[str, Camera],
+    result: SessionFit,
+    size: tuple[int, int],
+    report_dir: str | Path | None,
+) -> dict[str, Any]:
+    """Write one fitted session as the next episode (and its check picture); returns its summary entry."""
+    index = write_episode(writer, session, result.arrays, size)
+    if report_dir is not None:
+        cams = check_calibration(session, cameras)
+        path = Path(report_dir) / f"episode_{index:06d}.png"
+        _write_report(path, session, cams, result.fit, result.arrays, result.keypoints)
+    return {**result.summary, "episode_index": int(index)}
+
+
 def reconstruct(
     sessions: Sequence[Session],
     cameras: Mapping[str, Camera],
@@ -257,27 +335,14 @@ def reconstruct(
     progress: bool = True,
     report_dir: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Write one episode per session into the human dataset ``out``; returns a summary per session.
-    With ``report_dir``, also a check picture per episode (``traj2action.hand.report``).
+    """Write one episode per session into the human dataset ``out``, in this process; returns a summary
+    per session. With ``report_dir``, also a check picture per episode (``traj2action.hand.report``).
+    ``traj2action.hand.corpus`` runs the same per session as parallel, resumable jobs.
 
     A session where no frame could be fitted is skipped (listed with the reason); the others are kept."""
-    from traj2action.data import DatasetWriter
-
-    if not sessions:
-        raise ValueError("no sessions to reconstruct")
-    fps = {s.meta.fps for s in sessions}
-    if len(fps) != 1:
-        raise ValueError(f"sessions have different frame rates {sorted(fps)}; one dataset has one fps")
-    first = sessions[0]
-    size = config.image_size or next(first.cameras[first.meta.left_camera].frames()).shape[:2]
-    with_ego = first.meta.ego_camera is not None
+    fps, size, with_ego = dataset_layout(sessions, config)
     out = Path(out)
-    if append and out.exists():
-        writer = DatasetWriter.open(out)
-    else:
-        writer = DatasetWriter.create(
-            out, fps=fps.pop(), embodiment="human", features=hand_features(size, with_ego)
-        )
+    writer = open_writer(out, fps, size, with_ego, append)
     summary: dict[str, Any] = {"dataset": str(out), "episodes": [], "skipped": []}
     try:
         for session in sessions:
@@ -286,29 +351,11 @@ def reconstruct(
                     {"session": str(session.root), "reason": "ego camera presence differs"}
                 )
                 continue
-            cams = check_calibration(session, cameras)
-            kp = session_keypoints(session, config, detector_factory, progress)
-            fit = MultiViewFitter(layer, cams, config.fit).fit(kp, progress=progress)
-            if not fit.valid.any():
-                summary["skipped"].append(
-                    {"session": str(session.root), "reason": "no frame has two usable views of the hand"}
-                )
+            result = fit_session(session, cameras, layer, config, detector_factory, progress)
+            if result.arrays is None:
+                summary["skipped"].append(result.summary)
                 continue
-            arrays = episode_arrays(fit, config.gap_fill)
-            index = write_episode(writer, session, arrays, tuple(size))
-            if report_dir is not None:
-                _write_report(Path(report_dir) / f"episode_{index:06d}.png", session, cams, fit, arrays, kp)
-            ok = fit.valid
-            summary["episodes"].append(
-                {
-                    "session": str(session.root),
-                    "episode_index": int(index),
-                    "frames": len(ok),
-                    "fitted_frames": int(ok.sum()),
-                    "gap_frames": int((~ok).sum()),
-                    "median_reprojection_error_px": float(np.median(fit.reprojection_error_px[ok])),
-                }
-            )
+            summary["episodes"].append(write_session(writer, session, cameras, result, size, report_dir))
     finally:
         writer.close()
     return summary

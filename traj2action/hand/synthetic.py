@@ -83,12 +83,14 @@ def _smooth(rng: np.random.Generator, t: np.ndarray, dims: int, freq: float = 0.
     return np.sin(t[:, None, None] * f + ph).sum(1) / 1.7
 
 
-def hand_motion(layer: ManoLayer, num_frames: int, fps: float = 30.0, seed: int = 0) -> HandMotion:
-    """Smooth reaching-and-grasping-like motion: ±15 cm around the workspace centre, the palm facing the
-    table turning by up to ~30°, the fingers opening and closing along the first pose components."""
+def hand_motion(
+    layer: ManoLayer, num_frames: int, fps: float = 30.0, seed: int = 0, reach: float = 0.15
+) -> HandMotion:
+    """Smooth reaching-and-grasping-like motion: ±``reach`` m around the workspace centre, the palm facing
+    the table turning by up to ~30°, the fingers opening and closing along the first pose components."""
     rng = np.random.default_rng(seed)
     t = np.arange(num_frames) / fps
-    transl_path = np.asarray(WORKSPACE_CENTRE) + 0.15 * _smooth(rng, t, 3) * np.array([1.0, 1.0, 0.5])
+    transl_path = np.asarray(WORKSPACE_CENTRE) + reach * _smooth(rng, t, 3) * np.array([1.0, 1.0, 0.5])
     base = axis_angle_to_matrix(np.array([np.pi / 2, 0.0, 0.0]))  # model +y (back of hand) -> world +z
     wobble = axis_angle_to_matrix(0.5 * _smooth(rng, t, 3))
     orient = matrix_to_axis_angle(wobble @ base)
