@@ -5,7 +5,9 @@ Fit: generated MANO motion of the stand-in hand, projected into calibrated virtu
 distortion), ``--noise-px`` Gaussian keypoint noise and ``--missing`` dropped detections per view and frame.
 Reports the median / 95th percentile 3D endpoint error (mm), the reprojection error (px) and frames per
 second of the fit, medians over ``--seeds`` sequences. Calibration: per-camera position (mm) and rotation
-(degrees) error of ``calib extrinsics`` on rendered board images.
+(degrees) error of ``calib extrinsics`` on rendered board images. Pixels: a rendered session of the
+stand-in hand (``--pixel-frames``) through MediaPipe's two interfaces and the fit, the whole chain from
+pixels scored against the true endpoint.
 """
 
 from __future__ import annotations
@@ -45,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-episodes", type=int, default=8)
     parser.add_argument(
         "--sim-noise-px", type=float, default=0.5, help="noise on the sim's exact projections"
+    )
+    parser.add_argument(
+        "--pixel-frames", type=int, default=60, help="frames of the rendered session (0: skip pixels)"
     )
 
 
@@ -102,6 +107,7 @@ def _fit(args: argparse.Namespace) -> dict:
             "iterations_first": cfg.iterations_first,
             "iterations_later": cfg.iterations_later,
             "chunk_length": cfg.chunk_length,
+            "stop_rel_improvement": cfg.stop_rel_improvement,
         },
         "targets": {"endpoint_median_mm": 5.0, "frames_per_s": 100},
     }
@@ -139,6 +145,55 @@ def _sim(args: argparse.Namespace) -> dict:
         "fitted_fraction": round(float(np.mean(fitted)), 4),
         "endpoint_error_mm": _mm(np.concatenate(errors)),
     }
+
+
+def _pixels(args: argparse.Namespace) -> dict:
+    """From pixels: a rendered session of the stand-in hand (3 rig views, 640x480) through MediaPipe (both
+    interfaces) and the fit, against the true endpoint; frames/s of detection (per view) and of the fit."""
+    try:
+        import mediapipe  # noqa: F401
+    except ImportError:
+        return {"skipped": "mediapipe is not installed (the [hand] extra, docs/hand.md)"}
+    from traj2action.hand.detect import DetectorConfig, MediaPipeDetector
+    from traj2action.hand.reconstruct import detect_keypoints, synced_keypoints
+    from traj2action.hand.render import rendered_session, rig_cameras
+    from traj2action.hand.session import load_session
+
+    layer = ManoLayer(load_mano(STANDIN_PATH))
+    cams = rig_cameras(args.views)
+    cfg = override(FitConfig(), args.set)
+    out: dict = {"frames": args.pixel_frames, "views": args.views, "image_size": [640, 480]}
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        path, motion = rendered_session(Path(tmp) / "s", layer, cams, args.pixel_frames, seed=0)
+        out["render_s_per_view_frame"] = round(
+            (time.perf_counter() - t0) / (args.pixel_frames * len(cams)), 4
+        )
+        session = load_session(path)
+        truth = endpoint(motion.keypoints_3d)
+        for api in ("tasks", "legacy"):
+            t0 = time.perf_counter()
+            per_camera = detect_keypoints(
+                session, lambda _c, api=api: MediaPipeDetector(DetectorConfig(api=api))
+            )
+            detect_s = time.perf_counter() - t0
+            kp = synced_keypoints(session, per_camera)
+            t0 = time.perf_counter()
+            res = MultiViewFitter(layer, cams, cfg).fit(kp)
+            fit_s = time.perf_counter() - t0
+            ok = res.valid
+            found = (kp[..., 2] > 0).any(-1)  # (T, V) the detector found the hand
+            out[api] = {
+                "views_with_a_detection": round(float(found.mean()), 3),
+                "fitted_fraction": round(float(ok.mean()), 3),
+                "endpoint_error_mm": _mm(np.linalg.norm(res.endpoint[ok] - truth[ok], axis=-1))
+                if ok.any()
+                else None,
+                "detect_frames_per_s_per_view": round(args.pixel_frames * len(cams) / detect_s, 1),
+                "fit_frames_per_s": round(args.pixel_frames / fit_s, 1),
+            }
+            print(f"[fit] pixels ({api}): {out[api]}", file=sys.stderr)
+    return out
 
 
 def _calibration() -> dict:
@@ -184,6 +239,8 @@ def _calibration() -> dict:
 def run(args: argparse.Namespace) -> dict:
     torch.set_num_threads(args.threads)
     out = {"fit": _fit(args), "calibration": _calibration()}
+    if args.pixel_frames:
+        out["pixels"] = _pixels(args)
     if args.sim_dataset:
         out["sim"] = _sim(args)
     return {

@@ -45,6 +45,11 @@ class FitConfig:
     # e c^2 / (e + c^2) of each squared error e, which caps the pull of gross detector errors (a wrong hand,
     # swapped fingers) at c^2 while staying close to the squared error for e << c^2.
     robust_px: float | None = None
+    # The paper's dynamic iterations: a frame stops once its best loss has not fallen by this fraction for
+    # ``patience`` iterations (Adam's loss is not monotone); the step ends when every frame has stopped.
+    # None: the fixed iteration counts above.
+    stop_rel_improvement: float | None = None
+    patience: int = 10
 
 
 @dataclass(frozen=True)
@@ -220,10 +225,23 @@ class MultiViewFitter:
             uv_t = torch.as_tensor(uv[idx], dtype=torch.float32)
             w_t = torch.as_tensor(w[idx] * active[:, None, None], dtype=torch.float32)
             act = torch.as_tensor(active, dtype=torch.float32)[:, None]
+            running = act.clone()  # rows still optimising this step (dynamic iterations)
+            best = torch.full((rows,), math.inf)
+            stale = torch.zeros(rows)
             for it in range(iters):
                 lr = cosine_lr(it, iters, cfg.lr_start, cfg.lr_end)
                 p = params.detach().requires_grad_(True)
-                (grad,) = torch.autograd.grad(self._loss(p, uv_t, w_t).sum(), p)
+                loss = self._loss(p, uv_t, w_t)  # (rows,)
+                (grad,) = torch.autograd.grad(loss.sum(), p)
+                if cfg.stop_rel_improvement is not None:
+                    value = loss.detach()
+                    better = value < best * (1 - cfg.stop_rel_improvement)
+                    best = torch.where(better, value, torch.minimum(best, value))
+                    stale = torch.where(better, torch.zeros_like(stale), stale + 1)
+                    running = running * (stale < cfg.patience).float()[:, None]
+                    if not running.any():
+                        break
+                act = running
                 count += act
                 m = torch.where(act > 0, 0.9 * m + 0.1 * grad, m)
                 v2 = torch.where(act > 0, 0.999 * v2 + 0.001 * grad**2, v2)
