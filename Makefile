@@ -3,7 +3,7 @@ SHELL := /bin/bash
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: setup demo test test-slow lint bench check-deps gpu-smoke
+.PHONY: setup demo test test-slow test-browser lint bench check-deps gpu-smoke
 
 setup:
 	@bash scripts/setup.sh
@@ -15,6 +15,9 @@ test: setup
 	.venv/bin/ruff check .
 	.venv/bin/ruff format --check .
 	.venv/bin/pytest -m "not slow" -q
+
+test-browser: setup
+	.venv/bin/pytest -m browser -q -ra
 
 test-slow: setup
 	.venv/bin/pytest -m slow -q

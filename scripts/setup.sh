@@ -15,6 +15,14 @@ if [ ${#need_apt[@]} -gt 0 ] && command -v apt-get >/dev/null 2>&1; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libegl1 libgl1 libglx-mesa0 libegl-mesa0 >/dev/null
 fi
 
+# The console's browser tests drive Debian's chromium and chromium-driver (never a downloaded browser).
+if ! command -v chromedriver >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 && [ "${SKIP_BROWSER:-0}" != 1 ]; then
+  echo "[setup] installing chromium and chromium-driver for the browser tests (SKIP_BROWSER=1 skips this)"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  { $SUDO apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium chromium-driver >/dev/null; } \
+    || echo "[setup] could not install chromium: the browser tests will be skipped (they say so)"
+fi
+
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 if [ ! -x .venv/bin/python ]; then

@@ -69,34 +69,11 @@ def _print_event(name: str, info: dict) -> None:
 
 
 def _robot(args) -> int:
-    from traj2action import constants as C
     from traj2action.robot.control_loop import stop_on_sigint
-    from traj2action.robot.factory import make_robot, make_teleop
-    from traj2action.robot.recorder import RecordConfig, record_robot
+    from traj2action.robot.recorder import record_robot, recording_setup
 
     cfg = _config(args)
-    sim_task = args.task if cfg.robot == "sim" else None
-    if sim_task is not None and sim_task not in C.TASKS:
-        raise ValueError(f"simulated recording needs a task id, one of {C.TASKS}; got {args.task!r}")
-    robot = make_robot(cfg, task=sim_task)
-    robot.connect()
-    teleop = make_teleop(cfg, robot, seed=args.seed)
-    teleop.connect()
-    instruction = args.instruction
-    if instruction is None and sim_task is not None:
-        robot.reset(seed=args.seed)
-        instruction = robot.info.get("task") or args.task
-    rec = RecordConfig(
-        task=instruction or args.task,
-        fps=cfg.control_hz,
-        image_size=cfg.image_size,
-        max_episodes=args.episodes,
-        start_low=cfg.start_low,
-        start_high=cfg.start_high,
-        realtime=cfg.teleop != "scripted",
-        seed=args.seed,
-        robot_type="franka" if cfg.robot == "franka" else "franka_sim",
-    )
+    robot, teleop, rec = recording_setup(cfg, args.task, args.instruction, args.episodes, args.seed)
     if cfg.teleop == "spacemouse":
         print("keys: s start, y success, d discard, r reset, q quit", file=sys.stderr)
     try:

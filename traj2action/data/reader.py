@@ -437,6 +437,18 @@ class Dataset:
             episode_index=k,
         )
 
+    def video_span(self, key: str, k: int) -> tuple[Path, float, float]:
+        """Where episode ``k`` of camera ``key`` lies: its video file and the first and end timestamps (s)
+        within it (v2.1 files hold one episode: from 0 to its length)."""
+        r = self._row(k)
+        start = float(r.get(f"videos/{key}/from_timestamp") or 0.0)
+        end = r.get(f"videos/{key}/to_timestamp")
+        return (
+            self.video_path(key, k),
+            start,
+            float(end) if end is not None else start + r["length"] / self.fps,
+        )
+
     def episode_frames(self, key: str, k: int) -> np.ndarray:
         """All decoded frames of camera ``key`` in episode ``k``: uint8 (length, H, W, 3), cached."""
         if key not in self.camera_keys:

@@ -129,6 +129,48 @@ def open_dataset(out: str | Path, cfg: RecordConfig, first_obs: dict[str, Any]):
     return DatasetWriter.create(out, cfg.fps, "robot", features=feats, robot_type=cfg.robot_type)
 
 
+def recording_setup(
+    device,
+    task: str,
+    instruction: str | None = None,
+    episodes: int | None = None,
+    seed: int = 0,
+    keys: bool = True,
+):
+    """The connected robot, teleop device and :class:`RecordConfig` of a recording with ``device`` (a
+    ``robot.config.DeviceConfig``): what ``traj2action record robot`` and the console both record with.
+    ``keys``: the SpaceMouse takes its events from the terminal (the console sends its own)."""
+    from .factory import make_robot, make_teleop
+
+    sim_task = task if device.robot == "sim" else None
+    if sim_task is not None and sim_task not in C.TASKS:
+        raise ValueError(f"simulated recording needs a task id, one of {C.TASKS}; got {task!r}")
+    robot = make_robot(device, task=sim_task)
+    robot.connect()
+    if device.teleop == "spacemouse" and not keys:
+        from .teleop import SpaceMouse
+
+        teleop = SpaceMouse(device.spacemouse, None)
+    else:
+        teleop = make_teleop(device, robot, seed=seed)
+    teleop.connect()
+    if instruction is None and sim_task is not None:
+        robot.reset(seed=seed)
+        instruction = robot.info.get("task") or task
+    rec = RecordConfig(
+        task=instruction or task,
+        fps=device.control_hz,
+        image_size=device.image_size,
+        max_episodes=episodes,
+        start_low=device.start_low,
+        start_high=device.start_high,
+        realtime=device.teleop != "scripted",
+        seed=seed,
+        robot_type="franka" if device.robot == "franka" else "franka_sim",
+    )
+    return robot, teleop, rec
+
+
 def record_robot(
     robot: Robot,
     teleop: TeleopDevice,
