@@ -86,6 +86,18 @@ def test_bad_requests_are_refused_with_a_reason(console):
     assert e.value.code == 404
 
 
+def test_a_prompt_set_on_the_page_is_stored_with_the_next_episodes(console):
+    _, base, tmp = console
+    assert _post(base, "/api/record/prompt", {"prompt": "  "})[0] == 400
+    assert _post(base, "/api/record/prompt", {"prompt": "lift the bottle gently"})[0] == 200
+    _until(lambda: _get(base, "/api/state")["record"]["task"] == "lift the bottle gently")
+    _post(base, "/api/record/start")
+    _until(lambda: _get(base, "/api/state")["record"]["scripted_done"])
+    _post(base, "/api/record/keep")
+    _until(lambda: _get(base, "/api/state")["record"]["saved"] == 1)
+    assert Dataset(tmp / "data" / "recorded").episodes[0]["tasks"] == ["lift the bottle gently"]
+
+
 def test_the_console_binds_to_loopback_by_default():
     from traj2action.cli.main import build_parser
 

@@ -48,7 +48,7 @@ def build_console(args: argparse.Namespace):
         raise ValueError("the scripted operator drives the simulation only: set teleop in the device config")
     record_frames, eval_frames = FrameBuffer(), FrameBuffer()
     record = RecordController(
-        lambda: recording_setup(device, args.task, None, None, args.seed, keys=False),
+        lambda prompt: recording_setup(device, args.task, prompt, None, args.seed, keys=False),
         args.out,
         args.task,
         args.episodes,

@@ -148,9 +148,11 @@ class RecordController:
         frames: FrameBuffer,
         teleop_name: str,
     ):
-        """``setup() -> (robot, teleop device, RecordConfig)``, connected (``recording_setup``); it runs in
-        the worker thread, which alone touches the robot (a simulator's renderer is bound to a thread)."""
+        """``setup(prompt) -> (robot, teleop device, RecordConfig)``, connected (``recording_setup``; prompt
+        None: the task's own); it runs in the worker thread, which alone touches the robot (a simulator's
+        renderer is bound to a thread)."""
         self.setup, self.out, self.task = setup, Path(out), task
+        self.prompt: str | None = None
         self.target, self.frames, self.teleop_name = target, frames, teleop_name
         self.log: list[dict[str, Any]] = []
         self.error: str | None = None
@@ -180,13 +182,12 @@ class RecordController:
 
         robot = None
         try:
-            raw, motion, cfg = self.setup()
+            raw, motion, cfg = self.setup(self.prompt)
             # Paced in real time, whatever the device: a person watches and presses the buttons.
             cfg = dataclasses.replace(cfg, realtime=True)
             self.task = cfg.task
             robot = PreviewRobot(raw, self.frames)
             teleop = ConsoleTeleop(motion, robot)
-            robot.observe(render=True)
             self._teleop = teleop
             self.summary = record_robot(robot, teleop, self.out, cfg, stop=self._stop, on_event=self._event)
             self.error = self.summary.error
@@ -198,6 +199,18 @@ class RecordController:
             if robot is not None:
                 robot.disconnect()
             self._ended = True
+
+    def set_prompt(self, prompt: str) -> None:
+        """Store ``prompt`` with the episodes recorded from now on (between episodes only): the recorder
+        restarts with it; the saved episodes stay as they are."""
+        if not prompt.strip():
+            raise ValueError("the prompt is empty")
+        if self.started_at is not None:
+            raise RuntimeError("an episode is being recorded: keep or discard it first")
+        self.close()
+        self.prompt = prompt.strip()
+        self._stop, self._thread, self._teleop, self._ended = threading.Event(), None, None, False
+        self.ensure_started()
 
     def ensure_started(self) -> None:
         if self._thread is None:

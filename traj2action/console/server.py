@@ -210,7 +210,11 @@ def _handler(console: Console):
             if path.startswith("/api/record/"):
                 if console.record is None:
                     raise ConsoleError("recording is off in this console")
-                console.record.press(path.removeprefix("/api/record/"))
+                what = path.removeprefix("/api/record/")
+                if what == "prompt":
+                    console.record.set_prompt(str(body.get("prompt", "")))
+                else:
+                    console.record.press(what)
                 return console.record.state()
             if path.startswith("/api/eval/"):
                 ev = console.evaluate

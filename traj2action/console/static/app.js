@@ -52,6 +52,7 @@ function renderRecord(r, cams, rates) {
   $("rec-scripted").textContent = r.scripted_done ? "- operator's motion finished: keep or discard" : "";
   $("rec-error").textContent = r.error || "";
   $("rec-start").disabled = r.collecting;
+  $("rec-prompt-set").disabled = r.collecting;
   $("rec-keep").disabled = $("rec-discard").disabled = !r.collecting;
   $("rec-log").innerHTML = r.log.map((e) => `<li>${new Date(e.t * 1000).toLocaleTimeString()} ${e.event}${e.episode !== undefined ? " " + e.episode : ""}</li>`).join("");
   streams("record-cameras", "record", cams);
@@ -165,6 +166,7 @@ $("rec-start").onclick = () => act("/api/record/start", {}, "rec-error");
 $("rec-keep").onclick = () => act("/api/record/keep", {}, "rec-error");
 $("rec-discard").onclick = () => act("/api/record/discard", {}, "rec-error");
 $("rec-reset-btn").onclick = () => act("/api/record/reset", {}, "rec-error");
+$("rec-prompt-set").onclick = () => act("/api/record/prompt", { prompt: $("rec-prompt").value }, "rec-error");
 const cfgIndex = () => +$("ev-config").value;
 $("ev-setup").onclick = () => act("/api/eval/setup", { config_index: cfgIndex() }, "ev-error");
 $("ev-start").onclick = () => act("/api/eval/start", {}, "ev-error");
