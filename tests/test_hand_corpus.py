@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from traj2action.calib import save_calibration
+from traj2action.data import Dataset
 from traj2action.hand.corpus import CorpusError, part_name, reconstruct_corpus
 from traj2action.hand.mano import ManoLayer, load_mano
 from traj2action.hand.reconstruct import ReconstructConfig
@@ -31,11 +32,10 @@ def corpus(tmp_path_factory):
     return root, sorted((root / "sessions").iterdir()), calib
 
 
-def _run(corpus, out, engine=SERIAL, **kw):
+def _run(corpus, out, engine=SERIAL, config=None, **kw):
     _, sessions, calib = corpus
-    return reconstruct_corpus(
-        sessions, calib, STANDIN_PATH, out, ReconstructConfig(), engine, progress=False, **kw
-    )
+    config = config or ReconstructConfig()
+    return reconstruct_corpus(sessions, calib, STANDIN_PATH, out, config, engine, progress=False, **kw)
 
 
 def _files(root: Path) -> list[Path]:
@@ -62,8 +62,9 @@ def test_a_failing_session_fails_alone_and_the_run_resumes(corpus, tmp_path):
     kp.write_bytes(good[: len(good) // 3])  # truncated
     corpus_b = (root, sorted(broken.iterdir()), corpus[2])
     out = tmp_path / "ds"
+    resized = ReconstructConfig(image_size=(48, 64))  # a tuple setting survives the settings check
     with pytest.raises(CorpusError, match=r"1 of 3 sessions failed.*s1") as e:
-        _run(corpus_b, out)
+        _run(corpus_b, out, config=resized)
     assert [f["session"] for f in e.value.summary["failed"]] == [str(broken / "s1")]
     assert not out.exists()  # nothing half-written at the dataset's path
     parts = out.with_name("ds.parts")
@@ -71,8 +72,9 @@ def test_a_failing_session_fails_alone_and_the_run_resumes(corpus, tmp_path):
     assert set(done) == {part_name(broken / "s0"), part_name(broken / "s2")}
 
     kp.write_bytes(good)  # the session is mended; the next run computes only it
-    summary = _run(corpus_b, out)
+    summary = _run(corpus_b, out, config=resized)
     assert summary["reused"] == 2 and len(summary["episodes"]) == 3 and not parts.exists()
+    assert Dataset(out).features["observation.images.left"]["shape"][:2] == [48, 64]
     with pytest.raises(CorpusError, match="already exists"):
         _run(corpus_b, out)
 
@@ -101,7 +103,6 @@ def test_parts_of_other_settings_are_not_reused(corpus, tmp_path):
 
 
 def test_the_corpus_equals_the_in_process_reconstruction(corpus, tmp_path):
-    from traj2action.data import Dataset
     from traj2action.hand.reconstruct import reconstruct
     from traj2action.hand.session import load_session
 

@@ -143,6 +143,7 @@ def reconstruct_corpus(
         "hand": hand,
         "threads": engine.threads,
     }
+    settings = json.loads(json.dumps(settings))  # as read back from disk (tuples become lists)
     _check_settings(parts, settings)
     summary: dict[str, Any] = {"dataset": str(out), "episodes": [], "skipped": [], "failed": [], "reused": 0}
     todo = []
