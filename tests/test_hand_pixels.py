@@ -5,11 +5,10 @@ import zipfile
 
 import numpy as np
 import pytest
-import torch
 
 from traj2action.hand.detect import BUNDLE_FILES, DetectorConfig, MediaPipeDetector, landmarker_bundle
 from traj2action.hand.mano import MEDIAPIPE_TO_MANO21, ManoLayer, load_mano
-from traj2action.hand.render import render_mesh, rendered_session, rig_cameras, table_image
+from traj2action.hand.render import motion_vertices, render_mesh, rendered_session, rig_cameras, table_image
 from traj2action.hand.standin import STANDIN_PATH
 from traj2action.hand.synthetic import hand_motion
 
@@ -27,15 +26,8 @@ def views(layer):
     pixels of each."""
     cam = rig_cameras(3)[0]
     motion = hand_motion(layer, 8, seed=0, reach=0.06)
-    with torch.no_grad():
-        verts, _ = layer(
-            *(
-                torch.as_tensor(a, dtype=torch.float32)
-                for a in (motion.global_orient, motion.hand_pose, motion.transl)
-            )
-        )
     background = table_image(cam.image_size)
-    images = [render_mesh(v, layer.faces, cam, background) for v in verts.double().numpy()]
+    images = [render_mesh(v, layer.faces, cam, background) for v in motion_vertices(layer, motion)]
     truth = [cam.project(kp)[list(MEDIAPIPE_TO_MANO21)] for kp in motion.keypoints_3d]
     return images, truth
 
@@ -51,16 +43,9 @@ def test_the_bundle_is_built_from_the_installed_package_once(tmp_path, monkeypat
 
 def test_rendering_is_deterministic(layer):
     cam = rig_cameras(1)[0]
-    motion = hand_motion(layer, 1, seed=3, reach=0.06)
-    with torch.no_grad():
-        verts, _ = layer(
-            *(
-                torch.as_tensor(a, dtype=torch.float32)
-                for a in (motion.global_orient, motion.hand_pose, motion.transl)
-            )
-        )
-    a = render_mesh(verts[0].double().numpy(), layer.faces, cam, table_image(cam.image_size))
-    b = render_mesh(verts[0].double().numpy(), layer.faces, cam, table_image(cam.image_size))
+    verts = motion_vertices(layer, hand_motion(layer, 1, seed=3, reach=0.06))[0]
+    a = render_mesh(verts, layer.faces, cam, table_image(cam.image_size))
+    b = render_mesh(verts, layer.faces, cam, table_image(cam.image_size))
     assert np.array_equal(a, b) and (a != table_image(cam.image_size)).any(axis=-1).sum() > 2000
 
 

@@ -106,6 +106,18 @@ def render_mesh(
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
+def motion_vertices(layer: ManoLayer, motion: HandMotion) -> np.ndarray:
+    """(T, V, 3) world-frame mesh vertices of the motion's frames."""
+    dtype = layer.v_template.dtype
+    with torch.no_grad():
+        verts, _ = layer(
+            torch.as_tensor(motion.global_orient, dtype=dtype),
+            torch.as_tensor(motion.hand_pose, dtype=dtype),
+            torch.as_tensor(motion.transl, dtype=dtype),
+        )
+    return verts.double().numpy()
+
+
 def rig_cameras(num: int = 3, distance: float = 0.5) -> list[Camera]:
     """The human rig's static cameras for rendered sessions: ``num`` 640x480 views about ``distance`` m from
     the workspace centre (MediaPipe needs the hand well inside the picture: 45-55 cm works)."""
@@ -130,15 +142,7 @@ def rendered_session(
     from .session import SessionMeta, SessionWriter
 
     motion = hand_motion(layer, num_frames, fps, seed, reach)
-    dtype = layer.v_template.dtype
-    with torch.no_grad():
-        verts, _ = layer(
-            torch.as_tensor(motion.global_orient, dtype=dtype),
-            torch.as_tensor(motion.hand_pose, dtype=dtype),
-            torch.as_tensor(motion.transl, dtype=dtype),
-        )
-    verts = verts.double().numpy()
-    faces = layer.faces
+    verts, faces = motion_vertices(layer, motion), layer.faces
     names = tuple(c.name for c in cameras)
     meta = SessionMeta(fps=fps, task="rendered hand motion", static_cameras=names, left_camera=names[0])
     backgrounds = {c.name: table_image(c.image_size, seed + i) for i, c in enumerate(cameras)}
