@@ -17,7 +17,19 @@ from .pipeline import DataSpec, RunSpec, Scale
 
 
 @frozen
+class TaskScale:
+    """A task's own demo counts and training steps, where the scale's defaults leave its robot-only
+    baseline at the floor on the validation configurations (chosen by ``experiment select``, recorded in
+    docs/results.md)."""
+
+    robot_demos: int
+    human_demos: int
+    steps: int
+
+
+@frozen
 class SuiteScale(Scale):
+    tasks: tuple[tuple[str, TaskScale], ...] = ()  # per-task departures from the defaults above
     image_preset: str = "sim"  # the image-based PWB pair kept beside the state-based suite
     image_steps: int = 1000  # with the preset's schedule (decay over 3,000 steps)
     # The task of the scaling, substitution and fps suites. The paper runs them on PTT; at a scale where
@@ -35,6 +47,9 @@ SCALES = {
         trials=50,
         image_size=96,
         overrides=("save_every=500", "schedule.decay_steps=1500", "torch_threads=1", "compile=true"),
+        # PTT at 30 demos x 1,500 steps: 0/50 on validation (memorised); at 120 x 4,000: 30% and 24% over two
+        # seeds (docs/results.md, "Choosing the benchmark's scale"). Human demos stay three times the robot's.
+        tasks=(("ptt", TaskScale(robot_demos=120, human_demos=360, steps=4000)),),
         curve_task="pwb",  # the one task these from-scratch state policies learn at 30 robot demos
     ),
     # Smoke test of the suite definitions.
@@ -48,6 +63,19 @@ SCALES = {
         overrides=("save_every=2",),
     ),
 }
+
+
+def for_task(scale: SuiteScale, task: str) -> SuiteScale:
+    """The scale as it applies to ``task``: its own demo counts and steps (the learning-rate decay follows
+    the steps) where ``scale.tasks`` has them."""
+    own = dict(scale.tasks).get(task)
+    if own is None:
+        return scale
+    decay = f"schedule.decay_steps={own.steps}"
+    overrides = tuple(decay if o.startswith("schedule.decay_steps=") else o for o in scale.overrides)
+    return dataclasses.replace(
+        scale, robot_demos=own.robot_demos, human_demos=own.human_demos, steps=own.steps, overrides=overrides
+    )
 
 
 def _data(task: str, who: str, n: int, scale: SuiteScale, tray: str | None = None) -> DataSpec:
@@ -77,13 +105,14 @@ def suite_main(scale: SuiteScale) -> list[RunSpec]:
     the same robot data for every variant."""
     runs = []
     for task in TASKS:
-        robot = [_data(task, "robot", scale.robot_demos, scale)]
-        human = [_data(task, "human", scale.human_demos, scale)]
+        s = for_task(scale, task)
+        robot = [_data(task, "robot", s.robot_demos, s)]
+        human = [_data(task, "human", s.human_demos, s)]
         runs += [
-            _run(scale, f"{task}_baseline", "baseline_pi0", "baseline", task, robot),
-            _run(scale, f"{task}_traj_robot", "traj_expert_robot_only", "traj2action", task, robot),
-            _run(scale, f"{task}_traj_human", "traj_expert_with_human", "traj2action", task, robot, human),
-            _run(scale, f"{task}_naive", "naive_cotrain", "naive_cotrain", task, robot, human),
+            _run(s, f"{task}_baseline", "baseline_pi0", "baseline", task, robot),
+            _run(s, f"{task}_traj_robot", "traj_expert_robot_only", "traj2action", task, robot),
+            _run(s, f"{task}_traj_human", "traj_expert_with_human", "traj2action", task, robot, human),
+            _run(s, f"{task}_naive", "naive_cotrain", "naive_cotrain", task, robot, human),
         ]
     # Images (the paper's setting) on PWB only: this CPU trains the image preset ~5x slower (docs/results.md).
     robot = [_data("pwb", "robot", scale.robot_demos, scale)]
@@ -111,6 +140,7 @@ def _from_main(scale: SuiteScale, name: str, **fields) -> RunSpec:
 def suite_scaling(scale: SuiteScale) -> list[RunSpec]:
     """Success as human demos grow from 0 to all, at fixed robot data (both ends are ``main``'s runs)."""
     task = scale.curve_task
+    scale = for_task(scale, task)
     robot = [_data(task, "robot", scale.robot_demos, scale)]
     runs = [_from_main(scale, f"{task}_traj_robot", label="human_0", tags=(("human_demos", 0),))]
     for n in sorted({max(1, round(scale.human_demos * frac)) for frac in (0.25, 0.5)} - {scale.human_demos}):
@@ -136,6 +166,7 @@ def suite_substitution(scale: SuiteScale) -> list[RunSpec]:
     """Fewer robot demos plus human demos against robot-only; collection minutes come from the datasets.
     The robot-only rows are ``main``'s runs."""
     task = scale.curve_task
+    scale = for_task(scale, task)
     fewer = [_data(task, "robot", max(1, round(scale.robot_demos * 270 / 408)), scale)]  # the paper's 270/408
     runs = [
         _from_main(scale, f"{task}_baseline", label="baseline"),
@@ -155,6 +186,7 @@ def suite_fps(scale: SuiteScale) -> list[RunSpec]:
     from traj2action.train.config import DataConfig
 
     task = scale.curve_task
+    scale = for_task(scale, task)
     default = (DataConfig.human_trajectory_fps, DataConfig.robot_trajectory_fps)
     robot = [_data(task, "robot", scale.robot_demos, scale)]
     human = [_data(task, "human", scale.human_demos, scale)]
@@ -189,6 +221,7 @@ def blue_tray_configs() -> tuple[int, ...]:
 
 def suite_zero_shot(scale: SuiteScale) -> list[RunSpec]:
     """PTT with robot demos for the yellow tray only and human demos for both; scored on blue-tray prompts."""
+    scale = for_task(scale, "ptt")
     robot = [_data("ptt", "robot", scale.robot_demos, scale, tray="yellow")]
     human = [_data("ptt", "human", scale.human_demos, scale)]
     blue = blue_tray_configs()[: scale.trials]
@@ -334,18 +367,32 @@ def suite_select(scale: SuiteScale) -> list[RunSpec]:
     baseline alone. Runs at the scale's own robot-demo count share ``main``'s data and training."""
     runs = []
     for task in TASKS:
+        own = for_task(scale, task)
         for n in sorted({*SELECT_ROBOT_DEMOS, scale.robot_demos}):
-            robot = [_data(task, "robot", n, scale)]
+            shared = own is scale and n == scale.robot_demos  # main's own baseline: trained once
             runs.append(
                 _run(
                     scale,
-                    f"{task}_baseline" if n == scale.robot_demos else f"{task}_r{n}_baseline",
+                    f"{task}_baseline" if shared else f"{task}_r{n}_baseline",
                     f"baseline_robot_{n}",
                     "baseline",
                     task,
-                    robot,
+                    [_data(task, "robot", n, scale)],
                     eval_split="val",
-                    shared_with="main" if n == scale.robot_demos else "",
+                    shared_with="main" if shared else "",
+                )
+            )
+        if own is not scale:  # the task's own scale, chosen from the rows above: main's baseline
+            runs.append(
+                _run(
+                    own,
+                    f"{task}_baseline",
+                    f"baseline_robot_{own.robot_demos}",
+                    "baseline",
+                    task,
+                    [_data(task, "robot", own.robot_demos, own)],
+                    eval_split="val",
+                    shared_with="main",
                 )
             )
     return runs
