@@ -98,6 +98,13 @@ def test_a_prompt_set_on_the_page_is_stored_with_the_next_episodes(console):
     assert Dataset(tmp / "data" / "recorded").episodes[0]["tasks"] == ["lift the bottle gently"]
 
 
+def test_an_unknown_task_is_refused_before_serving(tmp_path, capsys):
+    from traj2action.cli.main import main
+
+    assert main(["console", "--task", "pour", "--out", str(tmp_path / "d")]) == 2
+    assert "unknown task 'pour'" in capsys.readouterr().err
+
+
 def test_the_console_binds_to_loopback_by_default():
     from traj2action.cli.main import build_parser
 

@@ -35,6 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def build_console(args: argparse.Namespace):
     """The :class:`~traj2action.console.server.Console` the arguments describe (nothing started yet)."""
+    from traj2action import constants as C
     from traj2action.console.controllers import EvalController, FrameBuffer, RecordController
     from traj2action.console.server import Console
     from traj2action.eval.evaluate import EvalConfig
@@ -44,6 +45,8 @@ def build_console(args: argparse.Namespace):
     device = load_device_config(args.config or CONFIG_DIR / "sim.json")
     if args.robot:
         device = dataclasses.replace(device, robot=args.robot)
+    if device.robot == "sim" and args.task not in C.TASKS:
+        raise ValueError(f"unknown task {args.task!r} for the simulation; tasks: {', '.join(C.TASKS)}")
     if device.robot == "franka" and device.teleop == "scripted":
         raise ValueError("the scripted operator drives the simulation only: set teleop in the device config")
     record_frames, eval_frames = FrameBuffer(), FrameBuffer()
