@@ -128,9 +128,12 @@ def test_a_stop_or_a_policy_error_during_async_inference_ends_cleanly():
         failing.calls += 1
         return numbered_policy()(obs)
 
-    failing.calls = 0
-    rec = L.run_episode(KinematicRobot(), failing, control_hz=100, execute_steps=3, max_steps=100, mode="rtc")
-    assert rec.stop_reason == L.POLICY_ERROR and "model exploded" in rec.error
+    for mode in ("rtc", "temporal-ensemble"):
+        failing.calls = 0
+        rec = L.run_episode(
+            KinematicRobot(), failing, control_hz=100, execute_steps=3, max_steps=100, mode=mode
+        )
+        assert rec.stop_reason == L.POLICY_ERROR and "model exploded" in rec.error
 
 
 def test_temporal_ensemble_averages_every_chunk_that_covers_a_step():
