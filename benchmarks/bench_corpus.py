@@ -18,7 +18,7 @@ from traj2action.hand.mano import ManoLayer, load_mano
 from traj2action.hand.reconstruct import ReconstructConfig
 from traj2action.hand.render import rendered_session, rig_cameras
 from traj2action.hand.standin import STANDIN_PATH
-from traj2action.parallel import EngineConfig
+from traj2action.parallel import EngineConfig, start_ray
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> dict:
         for name, engine in engines.items():
             t0 = time.perf_counter()
             if engine.engine == "ray":
-                ray.init(num_cpus=engine.workers, include_dashboard=False, log_to_driver=False)
+                start_ray(engine)  # what the command does: a local Ray with its workers at normal priority
             start_s = time.perf_counter() - t0
             summary = reconstruct_corpus(
                 roots, calib, STANDIN_PATH, root / name, ReconstructConfig(), engine, progress=False

@@ -70,6 +70,9 @@ def start_ray(cfg: EngineConfig):
             kwargs["address"] = cfg.address
         else:
             kwargs["num_cpus"] = cfg.workers or os.cpu_count()
+            # Ray starts its workers at nice 15 by default: beside any other busy process they then get a
+            # thirtieth of a core (importing torch took 57 s instead of 3 here). These jobs are the work.
+            os.environ.setdefault("RAY_worker_niceness", "0")
         ray.init(**kwargs)
     return ray
 
