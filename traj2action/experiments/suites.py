@@ -31,7 +31,9 @@ class TaskScale:
 class SuiteScale(Scale):
     tasks: tuple[tuple[str, TaskScale], ...] = ()  # per-task departures from the defaults above
     image_preset: str = "sim"  # the image-based PWB pair kept beside the state-based suite
-    image_steps: int = 1000  # with the preset's schedule (decay over 3,000 steps)
+    # PWB from images, 30 robot demos x 1,500 steps: 34% [22, 48] on validation (docs/results.md): inside
+    # 15-70%, where the state preset's baseline sits at the ceiling.
+    image_steps: int = 1500
     # The task of the scaling, substitution and fps suites. The paper runs them on PTT; at a scale where
     # PTT sits at the floor for every variant (docs/results.md) the curves would only measure zeros.
     curve_task: str = "ptt"
