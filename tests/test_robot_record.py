@@ -162,3 +162,26 @@ def test_human_needs_two_static_views_including_left(tmp_path):
     cfg = HumanRecordConfig(task="pick", static_cameras=("front",))
     with pytest.raises(ValueError, match="at least two static cameras"):
         record_human(cams, keys(), tmp_path, cfg)
+
+
+def test_each_episode_can_keep_the_robots_own_prompt(tmp_path):
+    """A simulated task whose prompt changes per episode (PTT's tray) stores each episode's own prompt."""
+
+    class Prompting(KinematicRobot):
+        resets = 0
+
+        def reset(self, start_position=None, **options):
+            super().reset(start_position, **options)
+            self.resets += 1
+
+        @property
+        def info(self):
+            return {**super().info, "task": f"put it in tray {self.resets % 2}"}
+
+    script = demo_script(episodes=2, fps=30, seconds=0.5)
+    cfg = RecordConfig(task="fallback", image_size=16, realtime=False, task_from_robot=True)
+    record_robot(Prompting(KinematicRobotConfig(image_size=16)), ScriptedTeleop(script), tmp_path / "ds", cfg)
+    prompts = [e["tasks"][0] for e in Dataset(tmp_path / "ds").episodes]
+    assert len(set(prompts)) == 2 and all(p.startswith("put it in tray") for p in prompts)  # one per episode
+    record_robot(robot(), ScriptedTeleop(demo_script(1, 30, 0.5)), tmp_path / "plain", cfg)
+    assert Dataset(tmp_path / "plain").episodes[0]["tasks"] == ["fallback"]  # no prompt of its own

@@ -52,6 +52,9 @@ class RecordConfig:
     realtime: bool = True  # pace at fps on a wall clock; False (simulation): as fast as possible
     seed: int = 0
     robot_type: str = "franka"
+    # Store the robot's own prompt of each episode (the simulation's, e.g. PTT's tray changes per episode)
+    # instead of ``task``, where the robot reports one.
+    task_from_robot: bool = False
 
 
 @dataclasses.dataclass
@@ -154,7 +157,8 @@ def recording_setup(
     else:
         teleop = make_teleop(device, robot, seed=seed)
     teleop.connect()
-    if instruction is None and sim_task is not None:
+    follow = instruction is None and sim_task is not None  # each episode's own prompt (PTT's tray varies)
+    if follow:
         robot.reset(seed=seed)
         instruction = robot.info.get("task") or task
     rec = RecordConfig(
@@ -167,6 +171,7 @@ def recording_setup(
         realtime=device.teleop != "scripted",
         seed=seed,
         robot_type="franka" if device.robot == "franka" else "franka_sim",
+        task_from_robot=follow,
     )
     return robot, teleop, rec
 
@@ -223,7 +228,8 @@ def record_robot(
             if SUCCESS in events or DISCARD in events or RESET in events:
                 if SUCCESS in events and writer.buffered_frames:
                     collect, reset = clock.now() - started, started - reset_from
-                    summary.saved.append(writer.save_episode(cfg.task, collect, reset))
+                    prompt = (robot.info.get("task") if cfg.task_from_robot else None) or cfg.task
+                    summary.saved.append(writer.save_episode(prompt, collect, reset))
                     summary.collect_time_s.append(collect)
                     summary.reset_time_s.append(reset)
                     notify(
