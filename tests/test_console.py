@@ -171,6 +171,7 @@ def test_record_two_episodes_keep_one_discard_one_in_a_browser(console):
         browser.get(base + "/#record")
         for k in range(2):
             browser.find_element(By.ID, "rec-start").click()
+            _until(lambda: _get(base, "/api/state")["record"]["collecting"])
             # the scripted operator moves the arm; the page says when it is done
             _until(lambda: "finished" in browser.find_element(By.ID, "rec-scripted").text)
             if k == 0:
@@ -264,3 +265,19 @@ def test_the_dataset_page_shows_video_trajectory_and_keypoints(console):
         _shot(browser, "datasets")
     finally:
         browser.quit()
+
+
+def test_buttons_pressed_in_quick_succession_reach_the_recorder_one_by_one():
+    from traj2action.console.controllers import ConsoleTeleop
+    from traj2action.robot.interfaces import DISCARD, START
+    from traj2action.robot.teleop import ScriptedTeleop, demo_script
+
+    class Still:
+        def observe(self, render=True):
+            return {}
+
+    teleop = ConsoleTeleop(ScriptedTeleop(demo_script(1)), Still())
+    teleop.events.put(START)
+    teleop.events.put(DISCARD)
+    assert teleop.read().events == {START} and teleop.collecting
+    assert teleop.read().events == {DISCARD} and not teleop.collecting and not teleop.motion_done

@@ -115,13 +115,15 @@ class ConsoleTeleop:
         self.motion.disconnect()
 
     def read(self) -> TeleopCommand:
+        # One button press per control period, in the order pressed (a Start and a Discard pressed in quick
+        # succession must reach the recorder as two events, not one set it reads as "start").
         events = set()
-        while not self.events.empty():
+        if not self.events.empty():
             events.add(self.events.get_nowait())
         if START in events and not self.collecting:
             self.collecting, self.motion_done = True, False
         elif events & {SUCCESS, DISCARD, RESET}:
-            self.collecting = False
+            self.collecting, self.motion_done = False, False
         still = np.zeros(6)
         if not self.collecting:
             self._idle += 1
