@@ -7,7 +7,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import time
 from pathlib import Path
 
 
@@ -91,5 +90,4 @@ def _run(args: argparse.Namespace) -> int:
         if console.evaluate is not None:
             console.evaluate.close()
         server.server_close()
-        time.sleep(0.1)
     return 0

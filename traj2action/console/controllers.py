@@ -410,26 +410,26 @@ class EvalController:
 
     def finish(self) -> Path:
         """Write ``report.json`` in ``eval``'s format (plus every redo and its reason)."""
-        from traj2action.eval.evaluate import summary_of
+        from traj2action.eval.evaluate import build_report
         from traj2action.eval.report import REPORT, write_json
 
         rows = self.rows()
         if not rows:
             raise RuntimeError("no trial has a result yet")
         self.out.mkdir(parents=True, exist_ok=True)
-        report = {
-            "checkpoint": str(self.checkpoint),
-            "task": self.task,
-            "variant": getattr(self, "_variant", None),
-            "config": dataclasses.asdict(self.cfg),
-            "summary": summary_of(rows, self.metric),
-            "trials": rows,
-            "redone": [{"config_index": t.config_index, **r} for t in self.trials.values() for r in t.redone],
-            "videos": {},
-            "plot": None,
-            "wall_s": time.monotonic() - self._t0,
-            "source": "console",
-        }
+        report = build_report(
+            self.checkpoint,
+            self.task,
+            getattr(self, "_variant", None),
+            self.cfg,
+            rows,
+            self.metric,
+            time.monotonic() - self._t0,
+        )
+        report["redone"] = [
+            {"config_index": t.config_index, **r} for t in self.trials.values() for r in t.redone
+        ]
+        report["source"] = "console"
         write_json(self.out / REPORT, report)
         return self.out / REPORT
 

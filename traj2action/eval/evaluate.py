@@ -246,19 +246,29 @@ def evaluate_checkpoint(
         [rows[i]["config_index"] for i in shown],
         f"{task.upper()} - {mcfg.variant} - {path.name}",
     )
-    report = {
-        "checkpoint": str(path),
-        "task": task,
-        "variant": mcfg.variant,
-        "config": dataclasses.asdict(cfg),
-        "summary": summary_of(rows, metric),
-        "trials": rows,
-        "videos": video_paths,
-        "plot": "trajectories.png",
-        "wall_s": time.monotonic() - t0,
-    }
+    report = build_report(path, task, mcfg.variant, cfg, rows, metric, time.monotonic() - t0)
+    report.update(videos=video_paths, plot="trajectories.png")
     write_json(out / REPORT, report)
     return report
+
+
+def build_report(
+    checkpoint, task: str, variant: str | None, cfg: EvalConfig, rows, metric: str, wall_s: float
+):
+    """The ``report.json`` of an evaluation (``eval`` and the console write the same one)."""
+    import dataclasses
+
+    return {
+        "checkpoint": str(checkpoint),
+        "task": task,
+        "variant": variant,
+        "config": dataclasses.asdict(cfg),
+        "summary": summary_of(rows, metric),
+        "trials": list(rows),
+        "videos": {},
+        "plot": None,
+        "wall_s": wall_s,
+    }
 
 
 def load_policy(checkpoint: Path):
