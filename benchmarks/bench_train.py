@@ -6,12 +6,21 @@ Measures, in one run: (1) dense matmul GFLOP/s in the preset's dtype (bf16 under
 through ``torch.compile`` (the ``compile=true`` training path, after its compile time) and (4) steps through
 the real data loader on a generated dataset (what a run sees, video decoding included). Reports medians;
 a batch is ``batch_size`` robot rows plus the human rows beside them (``data.human_batch_size``).
+
+``--reference REV`` also runs ``bench train`` of an earlier commit (a temporary git worktree, the same preset,
+variant, threads and steps, eager as that code trained) right after, in the same process tree, and reports
+``speedup_vs_reference``: this code's training path (compiled with ``--compile``) over REV's samples/s.
+Compare at the same rows per step: issue 15's code (9d4b787) drew 32 rows, half of them human on the
+generated data, which ``--batch-size 16 --human-batch-size 16`` reproduces here.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -34,6 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--human-batch-size", type=int, help="human rows beside the robot rows (default: the preset's)"
     )
     p.add_argument("--compile", action="store_true", help="also time the torch.compile training path")
+    p.add_argument("--reference", metavar="REV", help="also time this git commit's code (see the docstring)")
+    p.add_argument(
+        "--reference-batch-size", type=int, help="the reference's batch_size (default: its preset's)"
+    )
 
 
 def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
@@ -70,6 +83,33 @@ def _timed_steps(policy, optimizer, batches, autocast: bool, loss_fn=None) -> li
         optimizer.zero_grad(set_to_none=True)
         times.append(time.perf_counter() - t0)
     return times
+
+
+def reference_run(args: argparse.Namespace) -> dict:
+    """``bench train`` of commit ``args.reference`` in a temporary worktree (its own benchmark file and its
+    package, on this interpreter), eager, with this run's preset, variant, threads and steps."""
+    repo = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = Path(tmp) / "reference"
+        subprocess.run(
+            ["git", "-C", str(repo), "worktree", "add", "--detach", str(tree), args.reference],
+            check=True,
+            capture_output=True,
+        )
+        try:
+            cmd = [sys.executable, "-c", "from traj2action.cli.main import main; main()", "bench", "train"]
+            cmd += ["--preset", args.preset, "--variant", args.variant, "--threads", str(args.threads)]
+            cmd += ["--steps", str(args.steps), "--loader-steps", "0", "--no-fp32"]
+            if args.reference_batch_size:
+                cmd += ["--batch-size", str(args.reference_batch_size)]
+            env = {**os.environ, "PYTHONPATH": str(tree)}
+            print(f"[bench train] reference {args.reference}: {' '.join(cmd[3:])}", file=sys.stderr)
+            out = subprocess.run(cmd, cwd=tree, env=env, check=True, capture_output=True, text=True).stdout
+        finally:
+            subprocess.run(
+                ["git", "-C", str(repo), "worktree", "remove", "--force", str(tree)], capture_output=True
+            )
+    return {"commit": args.reference, **json.loads(out)}
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -150,7 +190,7 @@ def run(args: argparse.Namespace) -> dict:
     achieved = fps * samples_s / 1e9
     fp32_samples_s = rows / statistics.median(fp32_times) if fp32_times else None
     compiled_s = rows / statistics.median(compiled_times) if compiled_times else None
-    return {
+    result = {
         "preset": args.preset,
         "variant": m.variant,
         "dtype": str(dtype).removeprefix("torch."),
@@ -174,3 +214,8 @@ def run(args: argparse.Namespace) -> dict:
         "fp32_samples_per_s": round(fp32_samples_s, 2) if fp32_samples_s else None,
         "bf16_speedup_over_fp32": round(samples_s / fp32_samples_s, 2) if fp32_samples_s else None,
     }
+    if args.reference:
+        ref = reference_run(args)
+        result["reference"] = ref
+        result["speedup_vs_reference"] = round((compiled_s or samples_s) / ref["samples_per_s"], 2)
+    return result

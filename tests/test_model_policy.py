@@ -21,6 +21,7 @@ from traj2action.model import (
     synthetic_batch,
     unit_stats,
 )
+from traj2action.model.policy import ACTION_ROWS, PLAN_ROWS
 
 TINY = MODEL_PRESETS["tiny"]
 
@@ -108,6 +109,7 @@ def test_loss_has_three_parts_and_only_real_dims_and_rows_get_gradient(on_paddin
     policy, cfg = _policy("traj2action", f"loss_on_padding={str(on_padding).lower()}")
     seen = _capture_velocity_grads(policy)
     batch = synthetic_batch(cfg, 4, human_rows=1)
+    batch.update({ACTION_ROWS: torch.arange(4), PLAN_ROWS: torch.arange(0)})  # every row, every block
     batch[C.ACTION_IS_PAD][0, -3:] = True
     batch[C.TRAJECTORY_IS_PAD][1, -2:] = True
     out = _loss(policy, batch)
@@ -128,6 +130,30 @@ def test_loss_has_three_parts_and_only_real_dims_and_rows_get_gradient(on_paddin
     real[1, -2:, : cfg.trajectory_dim] = on_padding
     assert not g[~real].any()
     assert (g[real] != 0).float().mean() > 0.99
+
+
+@pytest.mark.parametrize("variant", ["traj2action", "shared_expert"])
+def test_rows_without_actions_skip_the_action_blocks_with_the_same_loss_and_gradients(variant):
+    """Training runs human rows over P, S' and T alone (``prepare_training_batch``): the same losses and the
+    same gradients as the whole sequence for every row, prefix dropping on."""
+    policy, cfg = _policy(variant, "traj_to_action_mask_prob=0.5")
+    batch = synthetic_batch(cfg, 6, human_rows=2)
+    batch[C.HAS_ACTION] = torch.tensor([True, False, True, True, False, True])
+    prepared = policy.prepare_training_batch(batch)
+    assert prepared[ACTION_ROWS].tolist() == [0, 2, 3, 5] and prepared[PLAN_ROWS].tolist() == [1, 4]
+    whole = {**batch, ACTION_ROWS: torch.arange(6), PLAN_ROWS: torch.arange(0)}  # every row, every block
+    results = []
+    for b in (batch, whole):
+        out = _loss(policy, b)
+        out["loss"].backward()
+        results.append((out, {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}))
+        policy.zero_grad(set_to_none=True)
+    (split, split_grads), (ref, ref_grads) = results
+    for key in ref:
+        torch.testing.assert_close(split[key], ref[key], atol=1e-6, rtol=1e-5)
+    assert split_grads.keys() == ref_grads.keys()
+    for name, g in ref_grads.items():
+        torch.testing.assert_close(split_grads[name], g, atol=1e-6, rtol=1e-4, msg=name)
 
 
 def test_loss_weights_scale_the_two_parts():

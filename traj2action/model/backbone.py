@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from traj2action.model.config import GemmaConfig
-from traj2action.model.layers import GEMMA_EPS, GemmaStack, rope, rope_tables
+from traj2action.model.layers import GEMMA_EPS, GemmaStack, attention, rope, rope_tables
 
 KVCache = list[tuple[Tensor, Tensor]]  # per layer: keys, values (B, kv_heads, L_prefix, head_dim), roped
 
@@ -23,24 +23,6 @@ def additive_mask(mask: Tensor, dtype: torch.dtype) -> Tensor:
     """Bool (B, Lq, Lk) -> additive (B, 1, Lq, Lk): 0 where allowed, -inf elsewhere. Built once per forward;
     SDPA on CPU runs about twice as fast with it as with a bool mask it must convert in every layer."""
     return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill(~mask, float("-inf"))[:, None]
-
-
-def attention(q: Tensor, k: Tensor, v: Tensor, bias: Tensor) -> Tensor:
-    """Grouped-query attention: q (B, H, Lq, D), k and v (B, KV, Lk, D), additive bias (B, 1, Lq, Lk) ->
-    (B, H, Lq, D); query head i reads KV head i // (H / KV), softmax in float32, scale 1 / sqrt(D).
-
-    Training on CPU runs it as two grouped matmuls (each KV head's queries in one, no expanded keys): at
-    the ``sim-state`` training shapes SDPA's CPU kernels take 2.3-2.8x as long forward + backward
-    (docs/training.md). Without gradients (sampling) and on GPUs, SDPA's fused kernels are faster.
-    """
-    if q.device.type != "cpu" or not torch.is_grad_enabled():
-        return F.scaled_dot_product_attention(q, k, v, attn_mask=bias, enable_gqa=True)
-    b, h, lq, d = q.shape
-    kv, lk = k.shape[1], k.shape[2]
-    g = h // kv
-    s = torch.matmul(q.reshape(b, kv, g * lq, d), k.transpose(-1, -2)).view(b, h, lq, lk)
-    p = torch.softmax(s.float() * d**-0.5 + bias, dim=-1).to(v.dtype)
-    return torch.matmul(p.view(b, kv, g * lq, lk), v).view(b, h, lq, d)
 
 
 def mot_forward(
@@ -55,6 +37,9 @@ def mot_forward(
 
     mask: (B, L_q, L_past + L_q) bool, True where a row may attend a column; positions: (B, L_q) ints.
     Returns each block's output after its stack's final norm, and the per-layer keys/values if asked.
+    Without ``past``, the rows of ``xs[0]`` (the prefix) must attend only ``xs[0]``'s columns (the block
+    mask's first row): their attention then runs over those columns alone, not over the whole sequence
+    (the same result; 20-40% of the training step's attention is the prefix's masked-out suffix columns).
     """
     cfg = stacks[0].cfg
     lengths = [x.shape[1] for x in xs]
@@ -62,6 +47,7 @@ def mot_forward(
     attn_bias = None
     heads = (cfg.num_heads, cfg.num_kv_heads, cfg.num_kv_heads)
     cos, sin = rope_tables(positions, cfg.head_dim)
+    n = lengths[0] if past is None and len(xs) > 1 else 0  # prefix rows attend the prefix alone
     cache: KVCache = []
     for i in range(cfg.depth):
         layers = [s.layers[i] for s in stacks]
@@ -78,7 +64,16 @@ def mot_forward(
             v = torch.cat([past[i][1].to(v.dtype), v], dim=2)
         if attn_bias is None:
             attn_bias = additive_mask(mask, q.dtype)
-        a = attention(q, k, v, attn_bias)
+        if n:
+            a = torch.cat(
+                [
+                    attention(q[:, :, :n], k[:, :, :n], v[:, :, :n], attn_bias[:, :, :n, :n]),
+                    attention(q[:, :, n:], k, v, attn_bias[:, :, n:]),
+                ],
+                dim=2,
+            )
+        else:
+            a = attention(q, k, v, attn_bias)
         a = a.transpose(1, 2).reshape(b, q.shape[2], cfg.num_heads * cfg.head_dim)
         outs = []
         for layer, x, a_i in zip(layers, xs, a.split(lengths, dim=1), strict=True):

@@ -182,17 +182,19 @@ MODEL_PRESETS: Registry = Registry("model")
 # tokenizer_path must be set to a local PaliGemma tokenizer directory (override tokenizer_path=DIR).
 MODEL_PRESETS.register("pi0", ModelConfig())
 
-# Trains from scratch on CPU in the simulation: 96 px images, 12 px patches (64 tokens a camera),
-# byte tokenizer. Sized from docs/model.md and measured (docs/model.md).
+# Trains from scratch on CPU in the simulation: 96 px images, 16 px patches (36 tokens a camera), one
+# token a word (1,024 hashed ids: the tasks' 20 words share none; a colour word is one embedding to ground,
+# and a prompt is 7-13 tokens, where UTF-8 bytes made it 26-50). Sized in docs/model.md; the patch size and
+# tokenizer were chosen for training speed on this CPU with the same losses (docs/training.md).
 _SMALL = ModelConfig(
     vision=VisionConfig(
-        image_size=96, patch_size=12, width=192, depth=4, mlp_dim=768, num_heads=4, gelu_approximate="none"
+        image_size=96, patch_size=16, width=192, depth=4, mlp_dim=768, num_heads=4, gelu_approximate="none"
     ),
     vlm=GemmaConfig(width=256, depth=4, mlp_dim=1024, num_heads=4, head_dim=64, gelu_approximate="none"),
     expert=GemmaConfig(width=128, depth=4, mlp_dim=512, num_heads=4, head_dim=64, gelu_approximate="none"),
-    tokenizer="bytes",
-    vocab_size=258,
-    max_token_len=64,
+    tokenizer="words",
+    vocab_size=1024,
+    max_token_len=16,
 )
 MODEL_PRESETS.register("small", _SMALL)
 

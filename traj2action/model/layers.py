@@ -102,6 +102,25 @@ def sinusoidal_time_embedding(t: Tensor, width: int, min_period: float, max_peri
     return torch.cat([torch.sin(angle), torch.cos(angle)], dim=1).float()
 
 
+def attention(q: Tensor, k: Tensor, v: Tensor, bias: Tensor | None = None) -> Tensor:
+    """Grouped-query attention: q (B, H, Lq, D), k and v (B, KV, Lk, D), additive bias (B, 1, Lq, Lk) or
+    None -> (B, H, Lq, D); query head i reads KV head i // (H / KV), softmax in float32, scale 1 / sqrt(D).
+
+    Training on CPU runs it as two grouped matmuls (each KV head's queries in one, no expanded keys): at
+    the ``sim-state`` training shapes SDPA's CPU kernels take 2.3-2.8x as long forward + backward
+    (docs/training.md). Without gradients (sampling) and on GPUs, SDPA's fused kernels are faster.
+    """
+    if q.device.type != "cpu" or not torch.is_grad_enabled():
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=bias, enable_gqa=True)
+    b, h, lq, d = q.shape
+    kv, lk = k.shape[1], k.shape[2]
+    g = h // kv
+    s = torch.matmul(q.reshape(b, kv, g * lq, d), k.transpose(-1, -2)).view(b, h, lq, lk)
+    s = s.float() * d**-0.5
+    p = torch.softmax(s if bias is None else s + bias, dim=-1).to(v.dtype)
+    return torch.matmul(p.view(b, kv, g * lq, lk), v).view(b, h, lq, d)
+
+
 class SiglipLayer(nn.Module):
     def __init__(self, cfg: VisionConfig):
         super().__init__()
@@ -121,7 +140,7 @@ class SiglipLayer(nn.Module):
             p(h).view(b, n, self.num_heads, -1).transpose(1, 2)
             for p in (self.q_proj, self.k_proj, self.v_proj)
         )
-        a = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, w)
+        a = attention(q, k, v).transpose(1, 2).reshape(b, n, w)
         x = x + self.out_proj(a)
         return x + self.fc2(F.gelu(self.fc1(self.layer_norm2(x)), approximate=self.gelu_approximate))
 

@@ -27,6 +27,10 @@ from traj2action.model.tokenizer import Tokenizer, build_tokenizer, tokenize
 # dimension that varies less than this is jitter (the quaternion of a down-pointing gripper, the roll of a
 # delta), and scaling it to unit variance would feed the network, and ask it for, amplified noise.
 STD_FLOOR = 1e-3
+# Training-batch entries ``prepare_training_batch`` adds: (n,) long indices of the rows with actions and of
+# the rows without (human rows, which train the plan only). Not dataset features.
+ACTION_ROWS = "rows.with_action"
+PLAN_ROWS = "rows.plan_only"
 
 
 class InputError(ValueError):
@@ -291,10 +295,33 @@ class Traj2ActionPolicy(nn.Module):
 
     # ----- training -----------------------------------------------------------------------------------
 
+    def prepare_training_batch(self, batch: Mapping) -> Mapping:
+        """``batch`` with its prompts tokenized (``with_tokens``) and, for a model with a trajectory expert,
+        its rows split into those with actions and those without (``ACTION_ROWS``, ``PLAN_ROWS``). The loss
+        then runs the rows without actions through the prefix and the trajectory blocks alone: their S and A
+        blocks are never attended by P, S' or T and carry no loss, so dropping them changes no loss and no
+        gradient (tested) and saves a third of a human row's tokens. Training calls this before the compiled
+        loss (the split is data, the compiled graph sees fixed row counts)."""
+        batch = self.with_tokens(batch)
+        if not self.cfg.has_trajectory_expert or ACTION_ROWS in batch:
+            return batch
+        has_action = _get(batch, C.HAS_ACTION, self._device()).bool().reshape(_batch_size(batch))
+        if has_action.all() or not has_action.any():
+            # Nothing to drop, or no action rows: then the action noise would be unused and a compiled
+            # graph would drop its draw, shifting every later draw away from eager mode's.
+            return batch
+        return {
+            **batch,
+            ACTION_ROWS: has_action.nonzero().flatten(),
+            PLAN_ROWS: (~has_action).nonzero().flatten(),
+        }
+
     def compute_loss(self, batch: Mapping) -> dict[str, Tensor]:
         """Flow-matching loss over real dims (and, by default, all steps, padded ones holding still); the
         action part only on rows with actions (human rows never train the action expert)."""
         cfg, dev = self.cfg, self._device()
+        if not torch.compiler.is_compiling():
+            batch = self.prepare_training_batch(batch)
         b = _batch_size(batch)
         has_action = _get(batch, C.HAS_ACTION, dev).bool().reshape(b)
         act, act_valid = self._action_target(batch, has_action, b, dev)  # (B, H, Da), (B, H, Da)
@@ -311,12 +338,52 @@ class Traj2ActionPolicy(nn.Module):
             if cfg.trajectory_time_lead > 0:  # a plan already clean when the actions are at t <= lead
                 traj_valid = traj_valid & (t > cfg.trajectory_time_lead)[:, None, None]
 
-        v_act, v_traj = self.velocity(batch, x_act, x_traj, t, self._drop_prefix(b, dev), has_action)
+        drop = self._drop_prefix(b, dev)
+        if ACTION_ROWS in batch:
+            rows = batch[ACTION_ROWS].to(dev)
+            v_act, v_traj = self._split_velocity(
+                batch, x_act, x_traj, t, drop, rows, batch[PLAN_ROWS].to(dev)
+            )
+            act, noise_act, act_valid = act[rows], noise_act[rows], act_valid[rows]
+            order = torch.cat([rows, batch[PLAN_ROWS].to(dev)])
+            traj, noise_traj, traj_valid = traj[order], noise_traj[order], traj_valid[order]
+        else:
+            v_act, v_traj = self.velocity(batch, x_act, x_traj, t, drop, has_action)
         action_loss = _masked_mse(v_act, noise_act - act, act_valid)
         zero = action_loss.new_zeros(())
         traj_loss = _masked_mse(v_traj, noise_traj - traj, traj_valid) if v_traj is not None else zero
         loss = cfg.trajectory_loss_weight * traj_loss + cfg.action_loss_weight * action_loss
         return {"loss": loss, "trajectory_loss": traj_loss, "action_loss": action_loss}
+
+    def _split_velocity(
+        self,
+        obs: Mapping,
+        x_act: Tensor,
+        x_traj: Tensor,
+        t: Tensor,
+        drop_prefix: Tensor | None,
+        action_rows: Tensor,
+        plan_rows: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """``velocity`` with the rows without actions run over P, S' and T alone (``prepare_training_batch``;
+        ``action_rows`` non-empty). Returns v_action (R, H, max_action_dim) of ``action_rows`` and v_trajectory (R + N, H,
+        max_trajectory_dim) of ``action_rows`` then ``plan_rows``, float32."""
+        state, traj_state = self._states(obs)
+        prefix, prefix_valid = self.embed_prefix(obs)
+        blocks, valid = self._layout(prefix_valid)
+        table, pos = self.table.to(prefix.device), positions(valid)
+        plan_block, act_block = self._suffix(state, traj_state, x_act, x_traj, t)
+        r, n = action_rows, plan_rows
+        drop = None if drop_prefix is None else drop_prefix[r]
+        mask = attention_mask(blocks, valid[r], table, drop)
+        outs, _ = mot_forward(self._stacks(), [prefix[r], plan_block[r], act_block[r]], mask, pos[r])
+        v_act, v_traj = self._velocities(outs)
+        if not n.numel():
+            return v_act, v_traj
+        lt = prefix.shape[1] + plan_block.shape[1]  # P, S', T
+        mask = attention_mask(blocks[:lt], valid[n, :lt], table)
+        outs, _ = mot_forward(self._stacks()[:2], [prefix[n], plan_block[n]], mask, pos[n, :lt])
+        return v_act, torch.cat([v_traj, self.trajectory_head.out_proj(outs[-1][:, 1:]).float()])
 
     def _steps(self, batch: Mapping, pad_key: str, b: int, dev) -> Tensor:
         """(B, H) bool: the steps the loss counts; padded ones too unless ``loss_on_padding`` is off."""

@@ -24,10 +24,11 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from traj2action import constants as C
 from traj2action.config import ConfigError, diff, from_dict, to_dict
 from traj2action.errors import RunError
 from traj2action.files import FileFormatError, atomic_write, read_json, read_jsonl, write_json_atomic
-from traj2action.model.policy import InputError
+from traj2action.model.policy import ACTION_ROWS, PLAN_ROWS, InputError
 
 from . import checkpoint as ck
 from .config import RESUMABLE_FIELDS, TrainConfig
@@ -42,12 +43,17 @@ METRICS = "metrics.jsonl"  # one JSON line per logged step: step, losses, lr, gr
 class TrainingLoss(nn.Module):
     """Routes ``forward`` to ``policy.compute_loss`` so DDP sees a normal forward pass. With ``compile``
     the loss (forward and backward) runs through torch.compile (inductor; the first steps compile), the
-    prompts tokenized before it so that no string reaches the compiled graph."""
+    prompts tokenized and the rows split before it (``prepare_training_batch``) so that no string and no
+    data-dependent shape reaches the compiled graph."""
 
-    def __init__(self, policy: nn.Module, compile: bool = False):
+    def __init__(self, policy: nn.Module, compile: bool = False, fixed_rows: bool = True):
+        """``fixed_rows``: every batch has the same number of rows with actions (``beside`` mixing). If not,
+        a compiled loss runs every row through every block (one graph), not the per-count row split
+        (``prepare_training_batch``) that would compile a graph for each count."""
         super().__init__()
         self.policy = policy
         self.compiled = compile
+        self.split_rows = fixed_rows or not compile
         self._loss = policy.compute_loss
         if compile:
             import torch._inductor.config as inductor_config
@@ -63,17 +69,10 @@ class TrainingLoss(nn.Module):
             for key, value in batch.items():  # the checks the compiled graph leaves out
                 if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
                     raise InputError(f"training batch {key!r} contains NaN or inf")
-        return self._loss(self.policy.with_tokens(batch))
-
-
-def _attention_kernels(device: torch.device) -> contextlib.AbstractContextManager:
-    """On CPU, SDPA's math path for the attention that still calls SDPA while training (the vision
-    encoder; the expert stacks use ``model.backbone.attention``): the fused CPU kernel's backward is slower."""
-    if device.type != "cpu":
-        return contextlib.nullcontext()
-    from torch.nn.attention import SDPBackend, sdpa_kernel
-
-    return sdpa_kernel(SDPBackend.MATH)
+        if not self.split_rows:
+            b = batch[C.HAS_ACTION].shape[0]
+            batch = {**batch, ACTION_ROWS: torch.arange(b), PLAN_ROWS: torch.arange(0)}
+        return self._loss(self.policy.prepare_training_batch(batch))
 
 
 def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
@@ -175,7 +174,6 @@ def _optimizer_step(model, batches, accelerator, optimizer, scheduler, cfg: Trai
         with (
             accelerator.no_sync(model) if not sync else contextlib.nullcontext(),
             accelerator.autocast(),
-            _attention_kernels(accelerator.device),
         ):
             losses = model(batch)
         accelerator.backward(losses["loss"] / cfg.grad_accum)
@@ -315,7 +313,9 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         set_rng_state(state["rng"][min(accelerator.process_index, len(state["rng"]) - 1)])
-    model, optimizer = accelerator.prepare(TrainingLoss(policy, compile=cfg.compile), optimizer)
+    model, optimizer = accelerator.prepare(
+        TrainingLoss(policy, compile=cfg.compile, fixed_rows=cfg.data.mixing == "beside"), optimizer
+    )
     loader = make_dataloader(
         data,
         cfg,
