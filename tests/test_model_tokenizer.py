@@ -99,3 +99,17 @@ def test_the_tokenizer_travels_inside_the_checkpoint(kind, paligemma_dir, tmp_pa
     loaded = load_pretrained(tmp_path / "ckpt")
     got = tokenize(loaded.tokenizer, ["pick up the water bottle"], cfg.max_token_len)[0]
     assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize("preset", ["small", "small-state"])
+def test_the_small_presets_give_every_simulated_prompt_its_own_ids_untruncated(preset):
+    """The simulation's prompts (both PTT trays) fit the small presets' token budget, and no two of their
+    words share a hashed id (a colour word collided with another word could not be grounded)."""
+    from traj2action.sim.tasks import TASK_IDS, get_task
+
+    cfg = MODEL_PRESETS[preset]
+    tokenizer = build_tokenizer(cfg.tokenizer, cfg.tokenizer_path, cfg.vocab_size)
+    prompts = {get_task(t).text(c) for t in TASK_IDS for c in get_task(t).eval_configs("val")}
+    assert {"yellow", "blue"} <= {w for p in prompts for w in p.split()}
+    assert max(len(tokenizer.encode(p)) for p in prompts) <= cfg.max_token_len
+    assert tokenizer.collisions(sorted(prompts)) == {}

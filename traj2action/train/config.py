@@ -75,8 +75,9 @@ class TrainConfig:
     # CPU threads for torch (0: torch's default). On a shared CPU one thread can be >10x faster than two:
     # a second OpenMP thread spins waiting for a core another process holds (docs/training.md).
     torch_threads: int = 0
-    # torch.compile the loss (forward + backward, one graph): sim-state trains 1.68x faster than eager on this
-    # CPU after ~56 s of compiling (docs/training.md); off for tiny runs and tests, where compiling dominates.
+    # torch.compile the loss (forward + backward, one graph): sim-state trains 1.4x faster than eager on this
+    # CPU after about a minute of compiling (docs/training.md); off for tiny runs and tests, where compiling
+    # dominates.
     compile: bool = False
 
     def validate(self) -> TrainConfig:
