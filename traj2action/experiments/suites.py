@@ -31,8 +31,9 @@ class TaskScale:
 class SuiteScale(Scale):
     tasks: tuple[tuple[str, TaskScale], ...] = ()  # per-task departures from the defaults above
     image_preset: str = "sim"  # the image-based PWB pair kept beside the state-based suite
-    # PWB from images, 30 robot demos x 1,500 steps: 34% [22, 48] on validation (docs/results.md): inside
-    # 15-70%, where the state preset's baseline sits at the ceiling.
+    # PWB from images, 30 robot demos x 1,500 steps: 30% [19, 44] on validation with the 16 px / hashed-word
+    # `sim` preset (34% with the earlier 12 px / bytes one; docs/results.md): inside 15-70%, where the state
+    # preset's baseline sits at the ceiling.
     image_steps: int = 1500
     # The task of the scaling, substitution and fps suites. The paper runs them on PTT; at a scale where
     # PTT sits at the floor for every variant (docs/results.md) the curves would only measure zeros.
