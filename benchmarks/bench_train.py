@@ -44,9 +44,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--compile", action="store_true", help="also time the torch.compile training path")
     p.add_argument("--reference", metavar="REV", help="also time this git commit's code (see the docstring)")
-    p.add_argument(
-        "--reference-batch-size", type=int, help="the reference's batch_size (default: its preset's)"
-    )
 
 
 def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
@@ -100,8 +97,6 @@ def reference_run(args: argparse.Namespace) -> dict:
             cmd = [sys.executable, "-c", "from traj2action.cli.main import main; main()", "bench", "train"]
             cmd += ["--preset", args.preset, "--variant", args.variant, "--threads", str(args.threads)]
             cmd += ["--steps", str(args.steps), "--loader-steps", "0", "--no-fp32"]
-            if args.reference_batch_size:
-                cmd += ["--batch-size", str(args.reference_batch_size)]
             env = {**os.environ, "PYTHONPATH": str(tree)}
             print(f"[bench train] reference {args.reference}: {' '.join(cmd[3:])}", file=sys.stderr)
             out = subprocess.run(cmd, cwd=tree, env=env, check=True, capture_output=True, text=True).stdout

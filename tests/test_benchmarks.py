@@ -24,3 +24,29 @@ def test_gpu_smoke_without_a_gpu_says_so(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # the same on a machine with a GPU
     with pytest.raises(SystemExit, match="no CUDA device"):
         main(["bench", "gpu_smoke"])
+
+
+def test_bench_train_times_a_reference_commit_in_the_same_run_and_cleans_up(capsys):
+    """``--reference REV`` runs REV's own ``bench train`` in a temporary worktree and reports the ratio;
+    the worktree is gone afterwards."""
+    import subprocess
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    if subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True).returncode:
+        pytest.skip("not a git checkout")
+
+    def worktrees():
+        return subprocess.run(
+            ["git", "-C", str(repo), "worktree", "list"], capture_output=True, text=True
+        ).stdout
+
+    before = worktrees()
+    args = ["bench", "train", "--preset", "tiny", "--steps", "1", "--loader-steps", "0", "--threads", "1"]
+    assert main([*args, "--reference", "HEAD"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["reference"]["commit"] == "HEAD" and out["reference"]["preset"] == "tiny"
+    assert out["speedup_vs_reference"] == pytest.approx(
+        out["samples_per_s"] / out["reference"]["samples_per_s"], rel=0.01
+    )
+    assert worktrees() == before

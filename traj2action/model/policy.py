@@ -295,15 +295,16 @@ class Traj2ActionPolicy(nn.Module):
 
     # ----- training -----------------------------------------------------------------------------------
 
-    def prepare_training_batch(self, batch: Mapping) -> Mapping:
+    def prepare_training_batch(self, batch: Mapping, split_rows: bool = True) -> Mapping:
         """``batch`` with its prompts tokenized (``with_tokens``) and, for a model with a trajectory expert,
         its rows split into those with actions and those without (``ACTION_ROWS``, ``PLAN_ROWS``). The loss
         then runs the rows without actions through the prefix and the trajectory blocks alone: their S and A
         blocks are never attended by P, S' or T and carry no loss, so dropping them changes no loss and no
         gradient (tested) and saves a third of a human row's tokens. Training calls this before the compiled
-        loss (the split is data, the compiled graph sees fixed row counts)."""
+        loss (the split is data, the compiled graph sees fixed row counts); ``split_rows=False`` keeps every
+        row whole (a compiled loss whose row counts vary would compile a graph for each)."""
         batch = self.with_tokens(batch)
-        if not self.cfg.has_trajectory_expert or ACTION_ROWS in batch:
+        if not (split_rows and self.cfg.has_trajectory_expert) or ACTION_ROWS in batch:
             return batch
         has_action = _get(batch, C.HAS_ACTION, self._device()).bool().reshape(_batch_size(batch))
         if has_action.all() or not has_action.any():
@@ -340,12 +341,10 @@ class Traj2ActionPolicy(nn.Module):
 
         drop = self._drop_prefix(b, dev)
         if ACTION_ROWS in batch:
-            rows = batch[ACTION_ROWS].to(dev)
-            v_act, v_traj = self._split_velocity(
-                batch, x_act, x_traj, t, drop, rows, batch[PLAN_ROWS].to(dev)
-            )
+            rows, plan_rows = batch[ACTION_ROWS].to(dev), batch[PLAN_ROWS].to(dev)
+            v_act, v_traj = self._split_velocity(batch, x_act, x_traj, t, drop, rows, plan_rows)
             act, noise_act, act_valid = act[rows], noise_act[rows], act_valid[rows]
-            order = torch.cat([rows, batch[PLAN_ROWS].to(dev)])
+            order = torch.cat([rows, plan_rows])
             traj, noise_traj, traj_valid = traj[order], noise_traj[order], traj_valid[order]
         else:
             v_act, v_traj = self.velocity(batch, x_act, x_traj, t, drop, has_action)
@@ -366,8 +365,8 @@ class Traj2ActionPolicy(nn.Module):
         plan_rows: Tensor,
     ) -> tuple[Tensor, Tensor]:
         """``velocity`` with the rows without actions run over P, S' and T alone (``prepare_training_batch``;
-        ``action_rows`` non-empty). Returns v_action (R, H, max_action_dim) of ``action_rows`` and v_trajectory (R + N, H,
-        max_trajectory_dim) of ``action_rows`` then ``plan_rows``, float32."""
+        ``action_rows`` non-empty). Returns v_action (R, H, max_action_dim) of ``action_rows`` and
+        v_trajectory (R + N, H, max_trajectory_dim) of ``action_rows`` then ``plan_rows``, float32."""
         state, traj_state = self._states(obs)
         prefix, prefix_valid = self.embed_prefix(obs)
         blocks, valid = self._layout(prefix_valid)

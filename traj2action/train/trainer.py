@@ -24,11 +24,10 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from traj2action import constants as C
 from traj2action.config import ConfigError, diff, from_dict, to_dict
 from traj2action.errors import RunError
 from traj2action.files import FileFormatError, atomic_write, read_json, read_jsonl, write_json_atomic
-from traj2action.model.policy import ACTION_ROWS, PLAN_ROWS, InputError
+from traj2action.model.policy import InputError
 
 from . import checkpoint as ck
 from .config import RESUMABLE_FIELDS, TrainConfig
@@ -69,10 +68,7 @@ class TrainingLoss(nn.Module):
             for key, value in batch.items():  # the checks the compiled graph leaves out
                 if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
                     raise InputError(f"training batch {key!r} contains NaN or inf")
-        if not self.split_rows:
-            b = batch[C.HAS_ACTION].shape[0]
-            batch = {**batch, ACTION_ROWS: torch.arange(b), PLAN_ROWS: torch.arange(0)}
-        return self._loss(self.policy.prepare_training_batch(batch))
+        return self._loss(self.policy.prepare_training_batch(batch, split_rows=self.split_rows))
 
 
 def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
