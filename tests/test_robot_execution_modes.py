@@ -83,13 +83,14 @@ def test_async_and_rtc_never_idle_after_the_first_chunk_and_switch_where_the_new
 
 @pytest.mark.parametrize("mode", ["async", "temporal-ensemble"])
 def test_realtime_async_sends_one_command_per_period_while_the_policy_thinks(mode):
-    """Inference (60 ms) shorter than what the chunk has left (8 steps of 20 ms): no hold after the first
-    chunk, and the commands keep the control period."""
+    """Inference (20 ms) well shorter than what the chunk has left (8 steps of 20 ms): no hold after the
+    first chunk, and the commands keep the control period. (With 60 ms of inference, 2.7x headroom, a
+    loaded 2-core machine let a hold through once; 8x keeps the claim and not the scheduler's noise.)"""
     calls = []
 
     def slow(obs):
         calls.append(time.monotonic())
-        time.sleep(0.06)
+        time.sleep(0.02)
         return numbered_policy()(obs)
 
     rec = L.run_episode(KinematicRobot(), slow, control_hz=50, execute_steps=4, max_steps=40, mode=mode)
