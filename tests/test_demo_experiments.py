@@ -1,5 +1,6 @@
 """Experiment suites: definitions, a tiny zero-shot suite end to end, docs/results.md sections."""
 
+import dataclasses
 import json
 
 import pytest
@@ -9,18 +10,18 @@ from traj2action.experiments.suites import SCALES, SUITES, blue_tray_configs, su
 
 
 def test_suite_definitions():
-    main = suite_runs("main", "cpu")
+    main = [s for s in suite_runs("main", "cpu") if s.seed == 0]
     assert len(main) == 18 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
     assert [s.preset for s in main].count("sim") == 2  # the image-based PWB pair
     for task in ("pwb", "srp"):
         robot = {s.robot for s in main if s.eval_task == task}
         assert len(robot) == 1  # every variant of a task trains on the same robot data
-    fps = suite_runs("fps", "cpu")
+    fps = suite_runs("fps", "cpu")  # one seed: not a suite the issue asks seeds of
     assert {dict(s.tags)["human_fps"] for s in fps} == {30, 15, 10} and len(fps) == 9
-    zs = suite_runs("zero-shot", "cpu")
+    zs = [s for s in suite_runs("zero-shot", "cpu") if s.seed == 0]
     assert all(d.tray == "yellow" for s in zs for d in s.robot)
     assert zs[1].eval_configs == blue_tray_configs() and 0 < len(blue_tray_configs()) < 50
-    scaling = [sum(d.episodes for d in s.human) for s in suite_runs("scaling", "cpu")]
+    scaling = [sum(d.episodes for d in s.human) for s in suite_runs("scaling", "cpu") if s.seed == 0]
     assert scaling == sorted(scaling) and scaling[0] == 0
     for name in ("scaling", "substitution", "fps"):  # the curves run on the scale's task
         assert {s.eval_task for s in suite_runs(name, "cpu")} == {SCALES["cpu"].curve_task}
@@ -42,6 +43,25 @@ def test_suite_definitions():
         suite_runs("ablation", "cpu")
 
 
+def test_seeded_suites_train_every_run_once_per_seed():
+    from traj2action.experiments.suites import SEEDED_SUITES, over_seeds
+
+    seeds = SCALES["cpu"].seeds
+    assert len(seeds) >= 3  # issue 15: every cell from at least 3 seeds
+    for name in SEEDED_SUITES:
+        runs = suite_runs(name, "cpu")
+        first = [s for s in runs if s.seed == seeds[0]]
+        assert len(runs) == len(seeds) * len(first) and len({s.name for s in runs}) == len(runs)
+        for seed in seeds[1:]:  # the same command but the seed, under the seeded name
+            again = [s for s in runs if s.seed == seed]
+            assert [s.name for s in again] == [f"{s.name}_s{seed}" for s in first]
+            assert [
+                dataclasses.replace(s, name=f.name, seed=0) for s, f in zip(again, first, strict=True)
+            ] == first
+    one = suite_runs("main", "tiny")
+    assert over_seeds(one, (0,)) == one and all(s.seed == 0 for s in one)
+
+
 def test_shared_runs_are_mains_runs_with_the_same_command(tmp_path):
     from traj2action.experiments.pipeline import train_command
 
@@ -49,7 +69,9 @@ def test_shared_runs_are_mains_runs_with_the_same_command(tmp_path):
     shared = [s for name in SUITES for s in suite_runs(name, "cpu") if s.shared_with]
     task = SCALES["cpu"].curve_task
     selected = {f"{t}_baseline" for t in ("pwb", "ptt", "srp", "spc")}  # select's runs at main's scale
-    assert {s.name for s in shared} == {f"{task}_traj_robot", f"{task}_traj_human"} | selected
+    seeded = ("", "_s1", "_s2")  # the curves' ends are main's runs, seed by seed
+    curves = {f"{task}_{run}{k}" for run in ("baseline", "traj_robot", "traj_human") for k in seeded}
+    assert {s.name for s in shared} == curves | selected
     for s in shared:
         assert s.shared_with == "main"
         assert train_command(s, [], [], tmp_path) == train_command(main[s.name], [], [], tmp_path)

@@ -38,6 +38,9 @@ class SuiteScale(Scale):
     # The task of the scaling, substitution and fps suites. The paper runs them on PTT; at a scale where
     # PTT sits at the floor for every variant (docs/results.md) the curves would only measure zeros.
     curve_task: str = "ptt"
+    # Training seeds of the suites in SEEDED_SUITES: every run is trained once per seed on the same data
+    # (seed 0 keeps the run's name, seed k adds "_sk"), and the tables pool each row over its seeds.
+    seeds: tuple[int, ...] = (0,)
 
 
 SCALES = {
@@ -54,6 +57,7 @@ SCALES = {
         # seeds (docs/results.md, "Choosing the benchmark's scale"). Human demos stay three times the robot's.
         tasks=(("ptt", TaskScale(robot_demos=120, human_demos=360, steps=4000)),),
         curve_task="pwb",  # the one task these from-scratch state policies learn at 30 robot demos
+        seeds=(0, 1, 2),  # issue 15: every cell of main, zero-shot and the curves from at least 3 seeds
     ),
     # Smoke test of the suite definitions.
     "tiny": SuiteScale(
@@ -412,9 +416,25 @@ SUITES: dict[str, Callable[[SuiteScale], list[RunSpec]]] = {
 }
 
 
+# Suites trained once per ``SuiteScale.seeds``; ``select`` chooses the scale from one seed and ``fidelity``
+# names its own seeds.
+SEEDED_SUITES = ("main", "scaling", "substitution", "zero-shot")
+
+
+def over_seeds(runs: list[RunSpec], seeds: tuple[int, ...]) -> list[RunSpec]:
+    """Every run once per training seed, seed by seed (a suite's first seed completes before the next
+    starts). Seed 0 keeps the run's name; a run shared with another suite gets the same seeded name there."""
+    return [
+        r if seed == 0 else dataclasses.replace(r, name=f"{r.name}_s{seed}", seed=seed)
+        for seed in seeds
+        for r in runs
+    ]
+
+
 def suite_runs(name: str, scale: str) -> list[RunSpec]:
     if name not in SUITES:
         raise ValueError(f"unknown experiment {name!r}; experiments: {', '.join(SUITES)}")
     if scale not in SCALES:
         raise ValueError(f"unknown scale {scale!r}; scales: {', '.join(SCALES)}")
-    return SUITES[name](SCALES[scale])
+    runs = SUITES[name](SCALES[scale])
+    return over_seeds(runs, SCALES[scale].seeds) if name in SEEDED_SUITES else runs
