@@ -156,9 +156,22 @@ def test_the_policy_sees_each_trials_own_prompt_not_the_task_name():
     robot.connect()
     try:
         cfg = EvalConfig(configs=tuple(ks), max_steps=2, execute_steps=H, videos=0)
-        run_trials(robot, policy, "ptt", "success_rate", cfg, progress=False, policy_images=False)
+        rows, _, _ = run_trials(
+            robot, policy, "ptt", "success_rate", cfg, progress=False, policy_images=False
+        )
     finally:
         robot.disconnect()
     task = get_task("ptt")
-    assert seen == [task.text(configs[k]) for k in ks]
+    assert seen == [task.text(configs[k]) for k in ks] == [r["prompt"] for r in rows]  # and reported
     assert "yellow" in seen[0] and "blue" in seen[1]
+
+
+def test_trials_of_several_prompts_are_also_scored_per_prompt():
+    # PTT's two trays: a pooled 50% can be one tray learned and the other not
+    rows = [{"prompt": "yellow", "success": True}] * 3 + [{"prompt": "blue", "success": False}] * 3
+    summary = summary_of(rows, "success_rate")
+    assert summary["score"] == 0.5
+    assert {p: s["score"] for p, s in summary["by_prompt"].items()} == {"blue": 0.0, "yellow": 1.0}
+    assert summary["by_prompt"]["yellow"]["trials"] == 3
+    assert "by_prompt" not in summary_of(rows[:3], "success_rate")  # one prompt: nothing to split
+    assert "by_prompt" not in summary_of([{"success": True}], "success_rate")  # robots without a prompt

@@ -83,9 +83,12 @@ class TrialRobot:
         self.robot, self.policy_images = robot, policy_images
         self.key = None if video_camera is None else f"{C.IMAGE_PREFIX}{video_camera}"
         self.frames: list[np.ndarray] = []
+        self.prompt: str | None = None  # the trial's own task text, from its first observation
 
     def observe(self, render: bool = True) -> dict[str, Any]:
         obs = self.robot.observe(render=(render and self.policy_images) or self.key is not None)
+        if self.prompt is None and obs.get(C.TASK) is not None:
+            self.prompt = str(obs[C.TASK])
         if self.key is not None:
             if self.key not in obs:
                 raise ValueError(f"cannot record a video of camera {self.key!r}: the robot has {sorted(obs)}")
@@ -138,7 +141,12 @@ def run_trials(
         record = run_episode(target, policy_fn, loop)
         if target.frames:
             videos[k] = target.frames
-        row = {"config_index": k, **record.summary(), "wall_s": time.monotonic() - t0}
+        row = {
+            "config_index": k,
+            "prompt": target.prompt,
+            **record.summary(),
+            "wall_s": time.monotonic() - t0,
+        }
         rows.append(row)
         records.append(record)
         successes += bool(row["success"])
@@ -156,8 +164,16 @@ def sim_reset_options(k: int, start: str, split: str = "eval") -> dict[str, Any]
 
 
 def summary_of(rows: Sequence[Mapping[str, Any]], metric: str) -> dict[str, Any]:
+    """The score over ``rows``; with trials of several prompts (PTT's two trays) also the score of each
+    prompt's trials under ``by_prompt``, since the pooled number hides which target the policy learned."""
     waypoints = [r.get("waypoints") or 0 for r in rows] if metric == "task_progress" else None
-    return summarise(metric, [bool(r["success"]) for r in rows], waypoints)
+    summary = summarise(metric, [bool(r["success"]) for r in rows], waypoints)
+    prompts = sorted({r["prompt"] for r in rows if r.get("prompt") is not None})
+    if len(prompts) > 1:
+        summary["by_prompt"] = {
+            p: summary_of([r for r in rows if r.get("prompt") == p], metric) for p in prompts
+        }
+    return summary
 
 
 def task_metric(task: str) -> str:
