@@ -182,3 +182,29 @@ def test_a_killed_collection_resumes_to_the_dataset_an_uninterrupted_one_writes(
         collect("pwb", "robot", 3, killed, seed=0, image_size=16, progress=False, resume=True)["episodes"]
         == 3
     )
+
+
+def test_recovery_demonstrations_start_off_the_experts_path_after_the_nudge(tmp_path):
+    from traj2action.data import Dataset
+    from traj2action.sim.collection import PUSH_MIN_FRACTION, _run_episode
+
+    env = make_env("pwb", embodiment="robot", image_size=16, render=False)
+    push, moved = 0.04, []
+    for seed in range(4):
+        plain, _, plain_info = _run_episode(env, seed, None)
+        nudged, grips, info = _run_episode(env, seed, None, push)
+        assert plain_info["success"] and info["success"]
+        assert len(nudged) == len(grips) + 1 < len(plain)  # only what follows the nudge is kept
+        # The same expert draws until the nudge: the first kept frame lies off the plain run's whole path.
+        path = np.stack([f[STATE][:3] for f in plain])
+        moved.append(np.linalg.norm(path - nudged[0][STATE][:3], axis=1).min())
+    assert min(moved) > 0.25 * PUSH_MIN_FRACTION * push  # the expert corrects part of it while pushed
+    collect("pwb", "robot", 2, tmp_path / "r", seed=0, image_size=16, progress=False, push=push)
+    ds = Dataset(tmp_path / "r")
+    assert ds.num_episodes == 2
+    record = json.loads((tmp_path / "r" / "meta" / "sim_collection.json").read_text())
+    assert record["settings"]["push"] == push  # so --resume refuses to mix nudged and plain demos
+    with pytest.raises(ValueError, match="robot demonstrations only"):
+        collect("pwb", "human", 1, tmp_path / "h", push=push, progress=False)
+    with pytest.raises(ValueError, match="push must be"):
+        collect("pwb", "robot", 1, tmp_path / "n", push=-0.01, progress=False)

@@ -26,6 +26,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--image-size", type=int, default=96)
     c.add_argument("--fps", type=int, default=30)
     c.add_argument("--tray", choices=("yellow", "blue"), help="PTT only: always this target tray (zero-shot)")
+    c.add_argument(
+        "--push",
+        type=float,
+        default=0.0,
+        help="robot only: record recovery demonstrations, each from the end of a nudge of up to PUSH metres "
+        "in a random motion phase (docs/simulation.md)",
+    )
     c.add_argument("--overwrite", action="store_true", help="delete what --out holds and start again")
     c.add_argument(
         "--resume",
@@ -63,6 +70,7 @@ def _collect(args: argparse.Namespace) -> int:
         tray=args.tray,
         overwrite=args.overwrite,
         resume=args.resume,
+        push=args.push,
     )
     print(json.dumps(summary))
     return 0

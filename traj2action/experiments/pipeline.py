@@ -44,11 +44,13 @@ class DataSpec:
     seed: int = 0
     image_size: int = 96
     tray: str | None = None  # PTT only: restrict the target tray (the zero-shot experiment)
+    push: float = 0.0  # m: recovery demonstrations, each from the end of a nudge (traj2action.sim.collection)
 
     @property
     def name(self) -> str:
         tray = f"_{self.tray}" if self.tray else ""
-        return f"{self.task}_{self.embodiment}{tray}_{self.episodes}ep_s{self.seed}_{self.image_size}px"
+        push = f"_push{round(self.push * 1000)}mm" if self.push else ""
+        return f"{self.task}_{self.embodiment}{tray}{push}_{self.episodes}ep_s{self.seed}_{self.image_size}px"
 
 
 @frozen
@@ -87,6 +89,8 @@ def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Pa
         shutil.rmtree(out)
     t0 = time.monotonic()
     kwargs: dict[str, Any] = {"tray": spec.tray} if spec.tray else {}
+    if spec.push:
+        kwargs["push"] = spec.push
     collect(
         spec.task,
         spec.embodiment,

@@ -5,6 +5,13 @@ Robot episodes store the left and wrist cameras, the state, the endpoint, the ob
 cameras, the endpoint, the object poses relative to it (the robot's layout), the 21 3D keypoints, the top / side_left / side_right views, and the keypoints
 projected into every static camera; ``meta/cameras.json`` holds those cameras' intrinsics and extrinsics.
 Failed attempts are discarded and counted.
+
+Recovery demonstrations (``push``): a scripted demonstrator never leaves its own path, so a policy that
+drifts a few centimetres off it meets states no demonstration shows. With ``push > 0`` every attempt is
+nudged once, during a random motion phase, by up to ``push`` metres over ``PUSH_S`` (an outside force on
+the arm, not the operator's command), and the episode is recorded from the end of the nudge on: the
+operator's correction back to the task, from a state off its path. The nudge itself is never recorded, so
+no label teaches a policy to leave its path.
 """
 
 from __future__ import annotations
@@ -72,19 +79,59 @@ def _features(env: SimEnv, image_size: int) -> dict:
     )
 
 
-def _run_episode(env: SimEnv, seed: int, tray: str | None) -> tuple[list[dict], list[float], dict]:
-    """One scripted attempt: (observations incl. the final one, gripper commands, final info)."""
+PUSH_S = 0.3  # s, how long a recovery demonstration's nudge lasts
+PUSH_PHASES = ("approach", "move", "lift", "carry")  # the expert's motion phases a nudge may start in
+PUSH_MIN_FRACTION = 0.5  # a nudge moves the arm between this fraction of ``push`` and all of it
+
+
+class _Push:
+    """When and how one attempt is nudged: in a random motion phase of the expert's plan, a random delay
+    into it, by a random horizontal displacement (the approach heights stay the expert's)."""
+
+    def __init__(self, expert, push: float, fps: int, rng: np.random.Generator):
+        phases = [i for i, g in enumerate(expert.goals) if g.kind in PUSH_PHASES]
+        self.phase = int(rng.choice(phases))
+        self.delay = rng.uniform(0.0, 0.5)  # s into the phase
+        angle, size = rng.uniform(0, 2 * np.pi), push * rng.uniform(PUSH_MIN_FRACTION, 1.0)
+        self.steps = max(1, round(PUSH_S * fps))
+        self.step_delta = size / self.steps * np.array([np.cos(angle), np.sin(angle), 0.0])
+        self.done_at: int | None = None  # index of the first frame after the nudge
+        self._left = self.steps
+
+    def apply(self, expert, action: np.ndarray, frame: int) -> np.ndarray:
+        started = self._left < self.steps
+        due = expert.k > self.phase or (expert.k == self.phase and expert.timer >= self.delay)
+        if self._left == 0 or not (started or due):
+            return action
+        self._left -= 1
+        if self._left == 0:
+            self.done_at = frame + 1
+        return np.concatenate([action[:3] + self.step_delta, action[3:]])
+
+
+def _run_episode(
+    env: SimEnv, seed: int, tray: str | None, push: float = 0.0
+) -> tuple[list[dict], list[float], dict]:
+    """One scripted attempt: (observations incl. the final one, gripper commands, final info). With
+    ``push``, only what follows the nudge (module docstring); an attempt that ends first is a failure."""
     env.reset(seed=seed, options={"tray": tray} if tray else None)
     expert = make_expert(env, np.random.default_rng(seed))
+    nudge = _Push(expert, push, env.control_hz, np.random.default_rng([seed, 1])) if push > 0 else None
     obs = env.observe(render=True)
     frames, grips = [obs], []
     while True:
         action = expert.act()
+        if nudge is not None:
+            action = nudge.apply(expert, action, len(grips))
         obs, _, terminated, truncated, info = env.step(action)
         frames.append(obs)
         grips.append(float(action[6]))
         if terminated or truncated:
-            return frames, grips, info
+            if nudge is None:
+                return frames, grips, info
+            if nudge.done_at is None or nudge.done_at >= len(grips):  # nothing recorded after the nudge
+                return frames[-1:], [], {**info, "success": False}
+            return frames[nudge.done_at :], grips[nudge.done_at :], info
 
 
 def _robot_rows(frames: list[dict], grips: list[float]) -> list[dict]:
@@ -153,6 +200,7 @@ def collect(
     overwrite: bool = False,
     progress: bool = True,
     resume: bool = False,
+    push: float = 0.0,
 ) -> dict:
     """Write ``episodes`` successful scripted demonstrations; returns a summary (counts, timing).
 
@@ -160,6 +208,7 @@ def collect(
     (default 3x episodes) are tried; failures are discarded and counted. ``resume`` continues a killed or
     shorter collection of the same settings in ``out_dir`` where it stopped (``meta/sim_collection.json``
     records the settings and the seeds used), giving the dataset an uninterrupted run would have written.
+    ``push`` (m, robot only) records recovery demonstrations instead (module docstring).
     """
     from traj2action.data import DatasetWriter
 
@@ -173,6 +222,12 @@ def collect(
         "fps": fps,
         "tray": tray,
     }
+    if push:  # recorded only when set, so collections made before the option resume as they were
+        settings["push"] = push
+    if push < 0 or (push and embodiment != "robot"):
+        raise ValueError(
+            f"push must be >= 0 and applies to robot demonstrations only, got {push} for {embodiment}"
+        )
     if resume and overwrite:
         raise ValueError("--resume and --overwrite exclude each other")
     cameras = (*CAMERAS, *HUMAN_EXTRA_CAMERAS) if embodiment == "human" else CAMERAS
@@ -211,7 +266,7 @@ def collect(
         for attempt in range(start, len(seeds)):
             if saved >= episodes:
                 break
-            frames, grips, info = _run_episode(env, int(seeds[attempt]), tray)
+            frames, grips, info = _run_episode(env, int(seeds[attempt]), tray, push)
             if not info["success"]:
                 failures += 1
                 bar.set_postfix(failed=failures)
