@@ -30,11 +30,16 @@ def test_suite_definitions():
     assert {(s.variant, s.eval_split, s.human) for s in select} == {("baseline", "val", ())}
     assert {(s.eval_task, s.robot[0].episodes) for s in select} == {
         (t, n) for t in ("pwb", "ptt", "srp", "spc") for n in (15, 30)
-    } | {("ptt", 120)}  # PTT's own scale (SuiteScale.tasks), shared with main
-    ptt = {s.name: s for s in main if s.eval_task == "ptt"}
-    assert {s.steps for s in ptt.values()} == {4000} and {s.robot[0].episodes for s in ptt.values()} == {120}
-    assert "schedule.decay_steps=4000" in ptt["ptt_baseline"].overrides
-    assert ptt["ptt_traj_human"].human[0].episodes == 360  # human demos stay the larger, cheap part
+    } | {
+        (t, 120) for t in ("ptt", "srp", "spc")
+    }  # the tasks' own scales (SuiteScale.tasks), shared with main
+    for task in ("ptt", "srp", "spc"):
+        runs = {s.name: s for s in main if s.eval_task == task}
+        assert {s.steps for s in runs.values()} == {4000} and {
+            s.robot[0].episodes for s in runs.values()
+        } == {120}
+        assert "schedule.decay_steps=4000" in runs[f"{task}_baseline"].overrides
+        assert runs[f"{task}_traj_human"].human[0].episodes == 360  # human demos stay the larger, cheap part
     assert all(s.eval_split == "eval" for name in SUITES if name != "select" for s in suite_runs(name, "cpu"))
     for name in SUITES:
         names = [s.name for s in suite_runs(name, "tiny")]

@@ -53,9 +53,13 @@ SCALES = {
         trials=50,
         image_size=96,
         overrides=("save_every=500", "schedule.decay_steps=1500", "torch_threads=1", "compile=true"),
-        # PTT at 30 demos x 1,500 steps: 0/50 on validation (memorised); at 120 x 4,000: 30% and 24% over two
-        # seeds (docs/results.md, "Choosing the benchmark's scale"). Human demos stay three times the robot's.
-        tasks=(("ptt", TaskScale(robot_demos=120, human_demos=360, steps=4000)),),
+        # Validation baselines (docs/results.md, "Choosing the benchmark's scale"); human demos stay three times
+        # the robot's. PTT at 30 demos x 1,500 steps: 0/50 (memorised); at 120 x 4,000: 30% and 24% over two
+        # seeds. SPC: 12.0 progress at 30 x 1,500, 32.5 at 120 x 4,000. SRP: 3.2 at 30 x 1,500, 12.5 at
+        # 120 x 4,000 and 13.5 at 120 x 8,000: still below the band, and twice the steps buy one point.
+        tasks=tuple(
+            (task, TaskScale(robot_demos=120, human_demos=360, steps=4000)) for task in ("ptt", "srp", "spc")
+        ),
         curve_task="pwb",  # the one task these from-scratch state policies learn at 30 robot demos
         seeds=(0, 1, 2),  # issue 15: every cell of main, zero-shot and the curves from at least 3 seeds
     ),
