@@ -88,9 +88,6 @@ def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Pa
     if out.exists():  # an interrupted collection, or one by an older simulation: start it again
         shutil.rmtree(out)
     t0 = time.monotonic()
-    kwargs: dict[str, Any] = {"tray": spec.tray} if spec.tray else {}
-    if spec.push:
-        kwargs["push"] = spec.push
     collect(
         spec.task,
         spec.embodiment,
@@ -98,8 +95,9 @@ def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Pa
         out,
         seed=spec.seed,
         image_size=spec.image_size,
+        tray=spec.tray,
+        push=spec.push,
         progress=progress,
-        **kwargs,
     )
     mark_collected(out, spec, time.monotonic() - t0)
     return out
