@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from traj2action.errors import RunError
 from traj2action.experiments.runner import run_suite, update_results_md
 from traj2action.experiments.suites import SCALES, SUITES, blue_tray_configs, suite_runs
 
@@ -121,6 +122,30 @@ def test_tiny_zero_shot_suite_end_to_end(tmp_path):
     again = run_suite("zero-shot", tmp_path / "out", "tiny", results_md=md, progress=False)
     assert _stamps(tmp_path / "out") == finished  # finished datasets, runs and evaluations are not rewritten
     assert [r["score"] for r in again["rows"]] == [r["score"] for r in rows]
+
+
+def test_a_suite_run_in_parts_keeps_every_recorded_row_and_retires_stale_ones(tmp_path):
+    md = tmp_path / "docs" / "results.md"
+    record = tmp_path / "docs" / "results" / "zero-shot.json"
+    run_suite("zero-shot", tmp_path / "a", "tiny", only=["zs_traj_human"], results_md=md, progress=False)
+    # Another sitting, another output folder (another machine): the first part's row stays in the tables.
+    both = run_suite("zero-shot", tmp_path / "b", "tiny", only=["zs_baseline"], results_md=md, progress=False)
+    assert [r["run"] for r in both["rows"]] == ["zs_baseline", "zs_traj_human"]  # the suite's order
+    assert [r["run"] for r in json.loads(record.read_text())["rows"]] == ["zs_baseline", "zs_traj_human"]
+    assert "2 of the suite's 2 runs are recorded" in md.read_text()
+    # A row whose spec is no longer the suite's (here: other steps) is retired, not mixed in.
+    saved = json.loads(record.read_text())
+    saved["rows"][1]["spec"]["steps"] = 999
+    record.write_text(json.dumps(saved))
+    again = run_suite(
+        "zero-shot", tmp_path / "b", "tiny", only=["zs_baseline"], results_md=md, progress=False
+    )
+    assert [r["run"] for r in again["rows"]] == ["zs_baseline"]
+    assert "zs_traj_human" not in md.read_text().split("<!-- experiment:zero-shot -->")[1]
+    record.write_text('{"rows": [')
+    with pytest.raises(RunError, match=r"zero-shot\.json: results record is not valid JSON"):
+        run_suite("zero-shot", tmp_path / "b", "tiny", only=["zs_baseline"], results_md=md, progress=False)
+    assert record.read_text() == '{"rows": ['  # nothing is rewritten over a damaged record
 
 
 def _stamps(root):

@@ -3,6 +3,8 @@
 Suites: select (choose the scale on validation configurations), main, scaling, substitution, fps,
 zero-shot, fidelity. Finished runs are skipped and unfinished ones resumed,
 so a suite can be completed over several sittings; ``--only`` runs a subset, ``--list`` shows the runs.
+The docs section is made from the rows recorded in ``docs/results/NAME.json`` and this call's: a part run
+with ``--only`` adds its rows to those of earlier parts (rows whose run changed are retired).
 ``--workers N`` (a local Ray) or ``--address`` (a cluster) runs the independent runs in parallel, each
 with its own thread budget (``--threads``); the default runs them one after another here.
 """
@@ -21,9 +23,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("name", help="select, main, scaling, substitution, fps, zero-shot or fidelity")
     p.add_argument("--scale", default="cpu", help="cpu (default) or tiny (smoke test)")
     p.add_argument("--out", type=Path, default=Path("outputs/experiments"))
-    p.add_argument("--only", nargs="+", metavar="RUN", help="run only these runs of the suite")
+    p.add_argument(
+        "--only",
+        nargs="+",
+        metavar="RUN",
+        help="run only these runs of the suite (a part: the rows recorded for the others stay)",
+    )
     p.add_argument("--results-md", type=Path, default=Path("docs/results.md"), help="section written here")
-    p.add_argument("--no-docs", action="store_true", help="do not touch docs/results.md")
+    p.add_argument(
+        "--no-docs", action="store_true", help="do not touch docs/results.md or the suite's record beside it"
+    )
     p.add_argument("--list", action="store_true", help="list the suite's runs and exit")
     p.add_argument("--no-progress", action="store_true")
     add_engine_arguments(p, "run", default="serial")

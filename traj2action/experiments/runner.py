@@ -1,8 +1,15 @@
 """Run an experiment suite: every run's collect → train → evaluate (finished steps are skipped), then a
-table, a plot, ``results.json``, and the suite's section of ``docs/results.md`` beside the paper's figures."""
+table, a plot, ``results.json``, and the suite's section of ``docs/results.md`` beside the paper's figures.
+
+Beside the section, ``docs/results/<suite>.json`` records every row the tables were made from. A suite too
+long for one sitting or one machine is run in parts (``--only``): each part's rows join the record's, a
+recorded row counting while its run's spec and simulation version are still the suite's, so the tables
+always show every finished run and never a stale one.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import sys
@@ -11,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from traj2action.errors import RunError
+from traj2action.files import read_json_object, write_json_atomic
 from traj2action.parallel import EngineConfig, run_jobs
 
 from .pipeline import RunSpec, ensure_dataset, ensure_evaluated, ensure_trained, result_row
@@ -222,13 +230,34 @@ def update_results_md(path: Path, suite: str, body: str) -> None:
     path.write_text(text)
 
 
+def recorded_rows(path: Path, specs: list[RunSpec]) -> dict[str, dict[str, Any]]:
+    """The rows of the record at ``path`` that still describe one of ``specs``, by run name: same spec and
+    same simulation version (a changed suite or simulation retires a row instead of mixing it in)."""
+    from traj2action.sim.collection import SIM_VERSION
+
+    if not Path(path).is_file():
+        return {}
+    rows = read_json_object(path, "results record", RunError).get("rows")
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise RunError(f"{path}: a results record needs a list of row objects under 'rows'")
+    current = {s.name: json.loads(json.dumps(dataclasses.asdict(s))) for s in specs}
+    kept = {}
+    for r in rows:
+        if r.get("sim_version") == SIM_VERSION and current.get(r.get("run")) == r.get("spec"):
+            kept[r["run"]] = r
+    return kept
+
+
 def run_cell(suite: str, spec: RunSpec, out: Path, paper: dict, progress: bool = False) -> dict[str, Any]:
     """Train (or reuse) and evaluate one run of the suite; its results row. One job of the suite."""
+    from traj2action.sim.collection import SIM_VERSION
+
     runs = out.parent / spec.shared_with / "runs" if spec.shared_with else out / "runs"
     run = ensure_trained(runs, out.parent / "data", spec, progress=progress)
     report = ensure_evaluated(run, spec, progress=progress)
     row = result_row(run, spec, report)
     row["paper"] = paper_figure(suite, row, paper)
+    row["sim_version"] = SIM_VERSION
     if suite == "substitution":
         row["collect_reset_min"] = collection_minutes(run)
     return row
@@ -271,17 +300,22 @@ def run_suite(
 ) -> dict[str, Any]:
     """Train and evaluate the suite's runs (skipping finished ones), then write its results, table, plot
     and docs section. ``engine``: where the runs go (``traj2action.parallel``; default: one after another
-    in this process)."""
-    specs: list[RunSpec] = suite_runs(suite, scale)
+    in this process). With ``results_md``, the rows of this call join those of the record beside it
+    (``docs/results/<suite>.json``) that still match the suite, and the tables show them all."""
+    every: list[RunSpec] = suite_runs(suite, scale)
+    specs = every
     if only:
-        unknown = sorted(set(only) - {s.name for s in specs})
+        unknown = sorted(set(only) - {s.name for s in every})
         if unknown:
-            raise ValueError(f"unknown runs {unknown} in {suite!r}; runs: {', '.join(s.name for s in specs)}")
-        specs = [s for s in specs if s.name in only]
+            raise ValueError(f"unknown runs {unknown} in {suite!r}; runs: {', '.join(s.name for s in every)}")
+        specs = [s for s in every if s.name in only]
     out = Path(out) / suite
     paper = load_paper_reference()
+    record = None if results_md is None else Path(results_md).parent / "results" / f"{suite}.json"
+    recorded = {} if record is None else recorded_rows(record, every)
     t0 = time.monotonic()
-    rows = _run_cells(suite, specs, out, paper, engine, progress)
+    fresh = {r["run"]: r for r in _run_cells(suite, specs, out, paper, engine, progress)}
+    rows = [fresh.get(s.name) or recorded[s.name] for s in every if s.name in fresh or s.name in recorded]
     pooled = pooled_rows(rows)
     result = {"suite": suite, "scale": scale, "scale_settings": SCALES[scale].__dict__, "rows": rows}
     result.update(pooled=pooled, wall_s=time.monotonic() - t0)
@@ -295,16 +329,20 @@ def run_suite(
     if results_md is not None:
         import shutil
 
-        figure = Path(results_md).parent / "results" / f"{suite}.png"
+        figure = record.with_suffix(".png")
         figure.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(out / "plot.png", figure)
+        write_json_atomic(
+            record, json.loads(json.dumps({"suite": suite, "scale": scale, "rows": rows}, default=str))
+        )
         settings = ", ".join(f"{k}={v}" for k, v in SCALES[scale].__dict__.items())
         body = (
             f"## {suite}\n\nScale `{scale}` ({settings}). Scores in percent with 95% intervals (Wilson for "
             f"success rates, Student-t for task progress); `paper` is the real-robot figure of the paper.\n"
             f"Reproduce: `traj2action experiment {suite} --scale {scale}`.\n\n{table}\n\n"
             f"![{suite}](results/{suite}.png)\n\n"
-            f"Commands of each run: `{out / 'results.json'}` (`rows[].command`).\n"
+            f"Every row with its command, spec and per-trial outcomes: `{record.name}` beside the plot "
+            f"(`docs/results/`); {len(rows)} of the suite's {len(every)} runs are recorded.\n"
         )
         update_results_md(results_md, suite, body)
     return result

@@ -368,8 +368,9 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
 
 
 # Robot demos per task whose robot-only baselines ``select`` compares (issue 15: each task's baseline must
-# land between about 15% and 70%, chosen on validation configurations before any other variant is trained).
-SELECT_ROBOT_DEMOS = (15, 30)
+# land between about 15% and 70%, chosen on validation configurations before any other variant is trained;
+# 10 is the scarce end, the paper's regime of few robot demos beside many human ones).
+SELECT_ROBOT_DEMOS = (10, 15, 30)
 
 
 def suite_select(scale: SuiteScale) -> list[RunSpec]:
