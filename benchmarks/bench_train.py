@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> dict:
     from traj2action.config import override
     from traj2action.data.synthetic import write_synthetic
     from traj2action.model.policy import build_policy
-    from traj2action.train.config import TRAIN_PRESETS, with_variant
+    from traj2action.train.config import TRAIN_PRESETS, resolve_precision, with_variant
     from traj2action.train.data import build_training_data, fit_environment_state_dim, make_dataloader
     from traj2action.train.optim import build_optimizer
     from traj2action.train.trainer import TrainingLoss
@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> dict:
     if args.human_batch_size:
         cfg = override(cfg, [f"data.human_batch_size={args.human_batch_size}"])
     m = cfg.model
-    autocast = cfg.mixed_precision == "bf16"
+    autocast = resolve_precision(cfg.mixed_precision, "cpu") == "bf16"  # as training would on this CPU
     dtype = torch.bfloat16 if autocast else torch.float32
     print("[bench train] matmul throughput (bf16, fp32)", file=sys.stderr)
     gflops = {d: matmul_gflops(d) for d in (torch.bfloat16, torch.float32)}

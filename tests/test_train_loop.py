@@ -102,6 +102,27 @@ def test_gradient_accumulation_runs_end_to_end(tmp_path):
     assert abs(two.last_losses["loss"] - one.last_losses["loss"]) < 0.5 * one.last_losses["loss"]
 
 
+def test_auto_precision_is_bf16_only_where_the_device_computes_it_natively(tmp_path, monkeypatch):
+    # An AVX2-only CPU emulates bf16 matmuls (0.3 against 54 GFLOP/s in fp32): there "auto" trains in fp32.
+    from traj2action.train import config
+
+    assert (
+        TRAIN_PRESETS["sim-state"].mixed_precision == "auto"
+        and TRAIN_PRESETS["pi0"].mixed_precision == "auto"
+    )
+    for native, precision in ((True, "bf16"), (False, "no")):
+        monkeypatch.setattr(config, "bf16_is_native", lambda device, native=native: native)
+        assert config.resolve_precision("auto", "cpu") == precision
+        assert (
+            config.resolve_precision("no", "cpu") == "no"
+            and config.resolve_precision("bf16", "cpu") == "bf16"
+        )
+    # The run records what it trained in, not "auto" (accelerate's state is per process: fp32 here, as in
+    # every other test of this process).
+    train(_cfg("steps=1", "mixed_precision=auto"), tmp_path / "r", _data(), progress=False)
+    assert json.loads((tmp_path / "r" / "run.json").read_text())["mixed_precision"] == "no"
+
+
 def test_rerun_of_finished_run_does_nothing(tmp_path):
     train(_cfg("steps=1"), tmp_path / "r", _data(), progress=False)
     again = train(_cfg("steps=1"), tmp_path / "r", _data(), progress=False)

@@ -65,7 +65,10 @@ class TrainConfig:
     steps: int = 30_000  # optimiser steps; the run stops here (resuming with more steps continues it)
     batch_size: int = 32  # global samples per optimiser step (all processes, all accumulation steps)
     grad_accum: int = 1
-    mixed_precision: Literal["no", "bf16", "fp16"] = "bf16"
+    # "auto": bf16 where the device computes it natively (a CUDA GPU with bf16; a CPU whose oneDNN reports
+    # bf16 support: AVX512 or AMX), else full precision: on an AVX2-only CPU bf16 matmuls are emulated,
+    # 0.3 against 54 GFLOP/s in fp32 (`bench train`, AMD EPYC), and a run would train 13x slower.
+    mixed_precision: Literal["auto", "no", "bf16", "fp16"] = "auto"
     seed: int = 0
     save_every: int = 1_000  # steps; the last step is always saved
     keep_checkpoints: int = 2  # newest complete checkpoints kept (0 keeps all)
@@ -136,6 +139,25 @@ RESUMABLE_FIELDS = (
     "torch_threads",
     "compile",
 )
+
+
+def bf16_is_native(device: str) -> bool:
+    """Whether ``device`` ("cpu", "cuda", ...) runs bf16 matmuls natively rather than emulating them."""
+    import torch
+
+    if device == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if device == "cpu":
+        return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    return False
+
+
+def resolve_precision(mixed_precision: str, device: str) -> str:
+    """The precision a run trains in on ``device``: ``auto`` becomes ``bf16`` where it is native, ``no``
+    elsewhere; an explicit choice is kept."""
+    if mixed_precision != "auto":
+        return mixed_precision
+    return "bf16" if bf16_is_native(device) else "no"
 
 
 def with_data_clock(cfg: TrainConfig) -> TrainConfig:

@@ -30,7 +30,7 @@ from traj2action.files import FileFormatError, atomic_write, read_json, read_jso
 from traj2action.model.policy import InputError
 
 from . import checkpoint as ck
-from .config import RESUMABLE_FIELDS, TrainConfig
+from .config import RESUMABLE_FIELDS, TrainConfig, resolve_precision
 from .data import TrainingData, make_dataloader
 from .optim import build_optimizer, build_scheduler
 from .rng import rng_state, seed_everything, set_rng_state
@@ -194,7 +194,8 @@ def _accelerator(cfg: TrainConfig, run_dir: Path):
     kwargs: dict[str, Any] = {}
     if cfg.log_with:
         kwargs.update(log_with=list(cfg.log_with), project_dir=str(run_dir / "logs"))
-    return Accelerator(mixed_precision=cfg.mixed_precision, **kwargs)
+    device = "cuda" if torch.cuda.is_available() else "cpu"  # accelerate's choice (no MPS here)
+    return Accelerator(mixed_precision=resolve_precision(cfg.mixed_precision, device), **kwargs)
 
 
 def _restore(cfg: TrainConfig, run_dir: Path, data: TrainingData):
@@ -222,7 +223,7 @@ def _begin_segment(run_dir: Path, info: dict[str, Any], cfg, data, command, star
         status="running",
         processes=accelerator.num_processes,
         device=str(accelerator.device),
-        mixed_precision=cfg.mixed_precision,
+        mixed_precision=accelerator.mixed_precision,  # resolved: "auto" is bf16 or no on this device
     )
     info.pop("error", None)  # a resumed segment: the last one's failure is in its log, not here
     info.setdefault("segments", []).append({"from_step": start, "to_step": None, "wall_s": None})
