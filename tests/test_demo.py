@@ -21,6 +21,6 @@ def test_tiny_demo_end_to_end_and_rerun_skips(tmp_path):
     kept = ("collected.json", "run.json", "report.json", "COMPLETE", "model.safetensors")
     finished = {str(p): p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.name in kept}
     assert len(finished) >= 8
-    again = run_demo(tmp_path, "tiny", progress=False)
+    again = run_demo(tmp_path, "tiny", progress=False, jobs=1)  # in this process: the same rows
     assert {str(p): p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.name in kept} == finished
     assert [r["score"] for r in again["rows"]] == [r["score"] for r in rows]

@@ -30,7 +30,7 @@ def test_suite_definitions():
     select = suite_runs("select", "cpu")  # scale selection: baselines only, on the validation split
     assert {(s.variant, s.eval_split, s.human) for s in select} == {("baseline", "val", ())}
     assert {(s.eval_task, s.robot[0].episodes) for s in select} == {
-        (t, n) for t in ("pwb", "ptt", "srp", "spc") for n in (10, 15, 30)
+        (t, n) for t in ("pwb", "ptt", "srp", "spc") for n in (5, 10, 15, 30)
     } | {
         (t, 120) for t in ("ptt", "srp", "spc")
     }  # the tasks' own scales (SuiteScale.tasks), shared with main

@@ -2,8 +2,8 @@
 train a ``baseline`` (pi0, robot data only) and a ``traj2action`` policy (+ trajectory expert + human
 data), evaluate both on the fixed PWB configurations, print a table and write plots.
 
-Scales: ``default`` fits about 15 minutes on a 2-core CPU (state-based policies; see docs/training.md);
-``tiny`` is a smoke test of every step in about a minute.
+Scales: ``default`` takes about 20 minutes on this project's 2-core CPU, the two variants training side
+by side (state-based policies; docs/training.md); ``tiny`` is a smoke test of every step in about a minute.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Any
 
 from traj2action.config import frozen
 
-from .pipeline import DataSpec, RunSpec, Scale, ensure_evaluated, ensure_trained, result_row
+from .pipeline import DataSpec, RunSpec, Scale, ensure_dataset, ensure_evaluated, ensure_trained, result_row
 
 
 @frozen
@@ -148,25 +148,51 @@ def plot_demo(path: Path, rows: list[dict[str, Any]], run_dirs: list[Path]) -> N
     plt.close(fig)
 
 
-def run_demo(out: Path, scale_name: str = "default", seed: int = 0, progress: bool = True) -> dict[str, Any]:
+def _train_and_evaluate(spec: RunSpec, out: Path, scale: DemoScale, progress: bool) -> tuple[dict, str]:
+    """One variant: train (or reuse) and evaluate; its results row and run folder. A demo job."""
+    import torch
+
+    torch.set_num_threads(1)  # its own core: the run's torch_threads override says the same
+    run = ensure_trained(out / "runs", out / "data", spec, progress=progress)
+    print(f"[demo] {spec.name}: trained; evaluating on {spec.trials} {TASK.upper()} trials", file=sys.stderr)
+    eval_fields = {"max_steps": scale.max_steps} if scale.max_steps else {}
+    report = ensure_evaluated(run, spec, progress=progress, **eval_fields)
+    return result_row(run, spec, report), str(run)
+
+
+def run_demo(
+    out: Path, scale_name: str = "default", seed: int = 0, progress: bool = True, jobs: int | None = None
+) -> dict[str, Any]:
+    """Collect the datasets, then train and evaluate both variants, each in its own process on its own core
+    where the machine has two (``jobs``: processes; default one a variant, at most the CPU count): the two
+    trainings are independent, and one torch thread a run is the fast setting on a small CPU
+    (docs/training.md). The longer run (``traj2action``) shows its progress bars."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
     if scale_name not in SCALES:
         raise ValueError(f"unknown demo scale {scale_name!r}; scales: {', '.join(SCALES)}")
     scale = SCALES[scale_name]
     out = Path(out)
     t0 = time.monotonic()
-    rows, run_dirs = [], []
     specs = demo_runs(scale, seed)
-    for i, spec in enumerate(specs, 1):
-        print(f"[demo] {i}/{len(specs)} {spec.name}: collect (if needed) and train", file=sys.stderr)
-        run = ensure_trained(out / "runs", out / "data", spec, progress=progress)
-        print(
-            f"[demo] {i}/{len(specs)} {spec.name}: evaluate on {spec.trials} {TASK.upper()} trials",
-            file=sys.stderr,
-        )
-        eval_fields = {"max_steps": scale.max_steps} if scale.max_steps else {}
-        report = ensure_evaluated(run, spec, progress=progress, **eval_fields)
-        rows.append(result_row(run, spec, report))
-        run_dirs.append(run)
+    for d in dict.fromkeys(d for s in specs for d in (*s.robot, *s.human)):
+        print(f"[demo] collect (if needed) {d.name}", file=sys.stderr)
+        ensure_dataset(out / "data", d, progress)
+    jobs = jobs or min(len(specs), os.cpu_count() or 1)
+    print(f"[demo] train and evaluate {', '.join(s.name for s in specs)} ({jobs} at a time)", file=sys.stderr)
+    shown = specs[-1].name  # one progress bar at a time on the terminal
+    if jobs == 1:
+        done = [_train_and_evaluate(s, out, scale, progress) for s in specs]
+    else:
+        with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+            futures = [
+                pool.submit(_train_and_evaluate, s, out, scale, progress and s.name == shown) for s in specs
+            ]
+            done = [f.result() for f in futures]
+    rows = [row for row, _ in done]
+    run_dirs = [Path(run) for _, run in done]
     plot_demo(out / "demo.png", rows, run_dirs)
     result = {"scale": scale_name, "task": TASK, "rows": rows, "wall_s": time.monotonic() - t0}
     (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")

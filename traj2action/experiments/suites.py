@@ -369,44 +369,46 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
 
 # Robot demos per task whose robot-only baselines ``select`` compares (issue 15: each task's baseline must
 # land between about 15% and 70%, chosen on validation configurations before any other variant is trained;
-# 10 is the scarce end, the paper's regime of few robot demos beside many human ones).
-SELECT_ROBOT_DEMOS = (10, 15, 30)
+# 5 and 10 are the scarce end, the paper's regime of few robot demos beside many human ones).
+SELECT_ROBOT_DEMOS = (5, 10, 15, 30)
 
 
 def suite_select(scale: SuiteScale) -> list[RunSpec]:
     """Scale selection: the robot-only baseline of every task at each of ``SELECT_ROBOT_DEMOS``, scored on
     the validation configurations (never the evaluation ones), so the scale of ``main`` is chosen from the
-    baseline alone. Runs at the scale's own robot-demo count share ``main``'s data and training."""
+    baseline alone. The row at a task's own scale (its demos and steps) is ``main``'s baseline, trained
+    once."""
     runs = []
     for task in TASKS:
         own = for_task(scale, task)
+        rows = []
         for n in sorted({*SELECT_ROBOT_DEMOS, scale.robot_demos}):
-            shared = own is scale and n == scale.robot_demos  # main's own baseline: trained once
-            runs.append(
+            if n == own.robot_demos and own.steps == scale.steps:
+                continue  # main's own baseline, added below: trained once
+            rows.append(
                 _run(
                     scale,
-                    f"{task}_baseline" if shared else f"{task}_r{n}_baseline",
+                    f"{task}_r{n}_baseline",
                     f"baseline_robot_{n}",
                     "baseline",
                     task,
                     [_data(task, "robot", n, scale)],
                     eval_split="val",
-                    shared_with="main" if shared else "",
                 )
             )
-        if own is not scale:  # the task's own scale, chosen from the rows above: main's baseline
-            runs.append(
-                _run(
-                    own,
-                    f"{task}_baseline",
-                    f"baseline_robot_{own.robot_demos}",
-                    "baseline",
-                    task,
-                    [_data(task, "robot", own.robot_demos, own)],
-                    eval_split="val",
-                    shared_with="main",
-                )
+        rows.append(
+            _run(
+                own,
+                f"{task}_baseline",
+                f"baseline_robot_{own.robot_demos}",
+                "baseline",
+                task,
+                [_data(task, "robot", own.robot_demos, own)],
+                eval_split="val",
+                shared_with="main",
             )
+        )
+        runs += sorted(rows, key=lambda r: r.robot[0].episodes)
     return runs
 
 
