@@ -15,8 +15,11 @@ def test_suite_definitions():
     assert len(main) == 18 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
     assert [s.preset for s in main].count("sim") == 2  # the image-based PWB pair
     for task in ("pwb", "srp"):
-        robot = {s.robot for s in main if s.eval_task == task}
-        assert len(robot) == 1  # every variant of a task trains on the same robot data
+        for preset in ("sim-state", "sim"):  # the image pair is its own comparison, on its own data
+            robot = {s.robot for s in main if s.eval_task == task and s.preset == preset}
+            assert len(robot) <= 1  # every variant of a task trains on the same robot data
+    pwb = {s.name: s for s in main if s.eval_task == "pwb" and s.preset == "sim-state"}
+    assert pwb["pwb_baseline"].robot[0].episodes == 5 and pwb["pwb_traj_human"].human[0].episodes == 120
     fps = suite_runs("fps", "cpu")  # one seed: not a suite the issue asks seeds of
     assert {dict(s.tags)["human_fps"] for s in fps} == {30, 15, 10} and len(fps) == 9
     zs = [s for s in suite_runs("zero-shot", "cpu") if s.seed == 0]

@@ -57,10 +57,17 @@ SCALES = {
         # the robot's. PTT at 30 demos x 1,500 steps: 0/50 (memorised); at 120 x 4,000: 30% and 24% over two
         # seeds. SPC: 12.0 progress at 30 x 1,500, 32.5 at 120 x 4,000. SRP: 3.2 at 30 x 1,500, 12.5 at
         # 120 x 4,000 and 13.5 at 120 x 8,000: still below the band, and twice the steps buy one point.
-        tasks=tuple(
-            (task, TaskScale(robot_demos=120, human_demos=360, steps=4000)) for task in ("ptt", "srp", "spc")
+        # PWB, the one task learned from few demos: 30 robot demos sit at the ceiling (88% over three seeds),
+        # and on validation 10 score 76% [62.6, 85.7] and 5 score 22% [12.8, 35.2]; 5 robot demos beside
+        # 120 human ones is inside the band and the paper's regime of scarce robot data (sixth session).
+        tasks=(
+            ("pwb", TaskScale(robot_demos=5, human_demos=120, steps=1500)),
+            *(
+                (task, TaskScale(robot_demos=120, human_demos=360, steps=4000))
+                for task in ("ptt", "srp", "spc")
+            ),
         ),
-        curve_task="pwb",  # the one task these from-scratch state policies learn at 30 robot demos
+        curve_task="pwb",  # the one task these from-scratch state policies learn from few robot demos
         seeds=(0, 1, 2),  # issue 15: every cell of main, zero-shot and the curves from at least 3 seeds
     ),
     # Smoke test of the suite definitions.
