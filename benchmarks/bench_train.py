@@ -46,16 +46,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", metavar="REV", help="also time this git commit's code (see the docstring)")
 
 
-def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
-    """Median GFLOP/s of an n x n x n matmul (2 n^3 FLOPs) in ``dtype``."""
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    a @ b
+def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 5, enough_s: float = 0.05) -> float:
+    """Median GFLOP/s of an n x n x n matmul (2 n^3 FLOPs) in ``dtype``, n doubling from 256 up to ``n``
+    until one product takes ``enough_s``: where a dtype is emulated (bf16 on an AVX2 CPU, 0.3 GFLOP/s), a
+    2048-cube product takes a minute."""
+    size = 256
+    while True:
+        a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
+        t0 = time.perf_counter()
+        a @ b
+        if size >= n or time.perf_counter() - t0 >= enough_s:
+            break
+        size *= 2
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         a @ b
         times.append(time.perf_counter() - t0)
-    return 2 * n**3 / statistics.median(times) / 1e9
+    return 2 * size**3 / statistics.median(times) / 1e9
 
 
 def flops_per_sample(policy, batch, batch_size: int, autocast: bool) -> float:
