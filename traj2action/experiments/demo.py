@@ -149,10 +149,8 @@ def plot_demo(path: Path, rows: list[dict[str, Any]], run_dirs: list[Path]) -> N
 
 
 def _train_and_evaluate(spec: RunSpec, out: Path, scale: DemoScale, progress: bool) -> tuple[dict, str]:
-    """One variant: train (or reuse) and evaluate; its results row and run folder. A demo job."""
-    import torch
-
-    torch.set_num_threads(1)  # its own core: the run's torch_threads override says the same
+    """One variant: train (or reuse) and evaluate; its results row and run folder. A demo job (its thread
+    budget is the run's own ``torch_threads`` override)."""
     run = ensure_trained(out / "runs", out / "data", spec, progress=progress)
     print(f"[demo] {spec.name}: trained; evaluating on {spec.trials} {TASK.upper()} trials", file=sys.stderr)
     eval_fields = {"max_steps": scale.max_steps} if scale.max_steps else {}
