@@ -71,6 +71,17 @@ def test_seeded_suites_train_every_run_once_per_seed():
     assert over_seeds(one, (0,)) == one and all(s.seed == 0 for s in one)
 
 
+def test_a_sections_scale_line_names_what_each_task_trains_on():
+    from traj2action.experiments.runner import scale_summary
+
+    line = scale_summary(suite_runs("zero-shot", "cpu"))
+    assert line.startswith("PTT `sim-state` 120 robot + 0/360 human demos, 4,000 steps;")
+    assert "PWB" not in line and line.endswith("50 trials per run; training seeds 0, 1, 2")
+    main = scale_summary(suite_runs("main", "cpu"))
+    assert "PWB `sim-state` 5 robot + 0/120 human demos, 1,500 steps" in main
+    assert "PWB `sim` 30 robot + 0/90 human demos" in main
+
+
 def test_shared_runs_are_mains_runs_with_the_same_command(tmp_path):
     from traj2action.experiments.pipeline import train_command
 
@@ -270,19 +281,36 @@ def test_fidelity_suite_is_seeds_of_the_same_data_and_leave_one_out_ablations():
 
 
 def test_seeds_are_pooled_over_their_trials():
-    from traj2action.eval.metrics import wilson_interval
+    from traj2action.eval.metrics import t_interval, wilson_interval
     from traj2action.experiments.runner import pooled_rows, pooled_table
 
-    base = {"task": "pwb", "variant": "baseline", "metric": "success_rate"}
+    def row(run, label, variant, seed, per_trial, preset="sim-state"):
+        spec = {"name": run, "preset": preset, "variant": variant, "robot": [{"episodes": 5}], "seed": seed}
+        spec["tags"] = [["seed", seed]]  # a seed tag (the fidelity suite's) does not split a cell
+        score = sum(per_trial) / len(per_trial)
+        base = {"task": "pwb", "metric": "success_rate", "spec": spec, "score": score}
+        return {**base, "run": run, "label": label, "variant": variant, "seed": seed, "per_trial": per_trial}
+
     rows = [
-        {**base, "label": "b", "seed": 0, "score": 0.75, "per_trial": [True, True, True, False]},
-        {**base, "label": "b", "seed": 1, "score": 0.25, "per_trial": [True, False, False, False]},
-        {**base, "label": "single", "seed": 0, "score": 1.0, "per_trial": [True]},
+        row("b", "baseline_pi0", "baseline", 0, [True, True, True, False]),
+        row("b_s1", "baseline_pi0", "baseline", 1, [True, False, False, False]),
+        row("t", "traj", "traj2action", 0, [True, True, True, True]),
+        row("t_s1", "traj", "traj2action", 1, [False, True, False, False]),
+        # the image pair shares the labels but is its own cell, with its own baseline (none here)
+        row("img_t", "traj", "traj2action", 0, [True] * 4, preset="sim"),
+        row("img_t_s1", "traj", "traj2action", 1, [True] * 4, preset="sim"),
+        row("single", "single", "traj2action", 0, [True], preset="sim-fast"),  # one seed: not pooled
     ]
-    (p,) = pooled_rows(rows)  # a label with one seed is not pooled
-    assert p["score"] == 0.5 and p["trials"] == 8 and p["seed_scores"] == [0.75, 0.25]
-    assert p["seed_spread"] == 0.5 and tuple(p["ci95"]) == wilson_interval(4, 8)
-    assert "75 / 25" in pooled_table([p])
+    b, t, img = pooled_rows(rows)
+    assert b["score"] == 0.5 and b["trials"] == 8 and b["seed_scores"] == [0.75, 0.25]
+    assert b["seed_spread"] == 0.5 and tuple(b["ci95"]) == wilson_interval(4, 8)
+    assert b["vs_baseline"] is None and img["vs_baseline"] is None and img["runs"] == ["img_t", "img_t_s1"]
+    # seed 0 differs by [0, 0, 0, +1], seed 1 by [-1, +1, 0, 0]; per configuration, their mean:
+    per_config = [-0.5, 0.5, 0.0, 0.5]
+    assert t["vs_baseline"]["diff"] == 0.125 and t["vs_baseline"]["per_seed"] == [0.25, 0.0]
+    assert tuple(t["vs_baseline"]["ci95"]) == t_interval(per_config, lo=-1.0, hi=1.0)
+    table = pooled_table([b, t])
+    assert "75 / 25" in table and "+12.5 [" in table and "+25 / +0" in table
 
 
 def test_a_suite_on_ray_equals_the_serial_run(tmp_path):

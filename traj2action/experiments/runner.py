@@ -97,16 +97,64 @@ def markdown_table(suite: str, rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def seedless(row: dict[str, Any]) -> str:
+    """What a row's run is but for its training seed: its spec without name, seed and seed tag (rows of an
+    older record without a spec: label and task). Rows of one key are one cell trained from several seeds;
+    the label alone is not enough (the image PWB pair shares its labels with the state-based runs)."""
+    spec = row.get("spec")
+    if not isinstance(spec, dict):
+        return json.dumps([row["label"], row["task"]])
+    tags = [t for t in spec.get("tags", ()) if not (isinstance(t, list | tuple) and t and t[0] == "seed")]
+    rest = {k: v for k, v in spec.items() if k not in ("name", "seed", "tags")}
+    return json.dumps({**rest, "tags": tags}, sort_keys=True, default=str)
+
+
+def trial_scores(row: dict[str, Any]) -> list[float]:
+    """Each trial's score in [0, 1]: success, or the fraction of waypoints reached (task progress)."""
+    from traj2action.eval.metrics import NUM_WAYPOINTS
+
+    if row["metric"] == "task_progress":
+        return [min(NUM_WAYPOINTS, max(0, int(v))) / NUM_WAYPOINTS for v in row["per_trial"]]
+    return [float(bool(v)) for v in row["per_trial"]]
+
+
+def paired_difference(rows: list[dict[str, Any]], baseline: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Score minus the baseline's, paired by seed and by trial (trial k of every run is evaluation
+    configuration k): each configuration's difference averaged over the seeds both have, and a Student-t
+    interval over configurations. The interval holds the configurations' variance, not that of training
+    seeds beyond those run; the per-seed differences show the latter."""
+    from traj2action.eval.metrics import t_interval
+
+    base = {r.get("seed"): trial_scores(r) for r in baseline}
+    pairs = [(trial_scores(r), base[r.get("seed")]) for r in rows if r.get("seed") in base]
+    if not pairs or len({len(a) for a, _ in pairs} | {len(b) for _, b in pairs}) != 1:
+        return None
+    per_config = [sum(a[k] - b[k] for a, b in pairs) / len(pairs) for k in range(len(pairs[0][0]))]
+    return {
+        "diff": sum(per_config) / len(per_config),
+        "ci95": list(t_interval(per_config, lo=-1.0, hi=1.0)),
+        "per_seed": [sum(a) / len(a) - sum(b) / len(b) for a, b in pairs],
+    }
+
+
 def pooled_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Rows of the same ``label`` and task trained from several seeds, pooled: the score over all their
-    trials with its 95% interval, each seed's score, and the seed spread (max - min)."""
+    """Rows of one cell (``seedless``) trained from several seeds, pooled: the score over all their trials
+    with its 95% interval, each seed's score, the seed spread (max - min), and the paired difference to the
+    baseline trained on the same robot data, task and preset (``vs_baseline``)."""
     from traj2action.eval.metrics import summarise
 
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    groups: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
-        groups.setdefault((r["label"], r["task"]), []).append(r)
+        groups.setdefault(seedless(r), []).append(r)
+
+    def robot_cell(rs: list[dict[str, Any]]) -> str:
+        spec = rs[0].get("spec") or {}
+        keep = ("preset", "robot", "eval_task", "eval_split", "eval_configs", "steps", "trials")
+        return json.dumps([rs[0]["task"], *(spec.get(k) for k in keep)], default=str)
+
+    baselines = {robot_cell(rs): rs for rs in groups.values() if rs[0]["variant"] == "baseline"}
     out = []
-    for (label, task), rs in groups.items():
+    for rs in groups.values():
         if len({r.get("seed") for r in rs}) < 2 or not all(r.get("per_trial") for r in rs):
             continue
         metric = rs[0]["metric"]
@@ -114,29 +162,35 @@ def pooled_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         waypoints = trials if metric == "task_progress" else None
         s = summarise(metric, [v >= 8 if metric == "task_progress" else v for v in trials], waypoints)
         scores = [r["score"] for r in rs]
+        baseline = baselines.get(robot_cell(rs))
+        paired = None if baseline is None or baseline is rs else paired_difference(rs, baseline)
         out.append(
             {
-                "label": label,
-                "task": task,
+                "label": rs[0]["label"],
+                "task": rs[0]["task"],
                 "variant": rs[0]["variant"],
+                "runs": [r["run"] for r in rs],
                 "seeds": [r.get("seed") for r in rs],
                 "seed_scores": scores,
                 "seed_spread": max(scores) - min(scores),
                 "score": s["score"],
                 "ci95": s["score_ci95"],
                 "trials": s["trials"],
+                "vs_baseline": paired,
             }
         )
     return out
 
 
 def pooled_table(pooled: list[dict[str, Any]]) -> str:
-    head = ["label", "variant", "task", "seeds", "per seed", "pooled (95% CI)", "trials", "seed spread"]
+    head = ["run", "variant", "task", "seeds", "per seed", "pooled (95% CI)", "trials", "seed spread"]
+    head += ["vs baseline, paired (95% CI)", "per seed"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for p in pooled:
         lo, hi = p["ci95"]
+        d = p.get("vs_baseline")
         cells = [
-            p["label"],
+            p["runs"][0] if p.get("runs") else p["label"],
             p["variant"],
             p["task"].upper(),
             ",".join(str(x) for x in p["seeds"]),
@@ -144,6 +198,10 @@ def pooled_table(pooled: list[dict[str, Any]]) -> str:
             f"{100 * p['score']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]",
             str(p["trials"]),
             f"{100 * p['seed_spread']:.0f}",
+            ""
+            if d is None
+            else f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]",
+            "" if d is None else " / ".join(f"{100 * v:+.0f}" for v in d["per_seed"]),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -228,6 +286,29 @@ def update_results_md(path: Path, suite: str, body: str) -> None:
         pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip() + "\n\n" + block + "\n"
     )
     path.write_text(text)
+
+
+def scale_summary(specs: list[RunSpec]) -> str:
+    """What the suite's runs train on, per task and preset: demo counts, steps, trials and seeds as the
+    runs use them (a scale's own fields mix defaults with per-task departures that do not all apply)."""
+    groups: dict[tuple[str, str], dict[str, set]] = {}
+    for s in specs:
+        g = groups.setdefault((s.eval_task, s.preset), {"robot": set(), "human": set(), "steps": set()})
+        g["robot"].add(sum(d.episodes for d in s.robot))
+        g["human"].add(sum(d.episodes for d in s.human))
+        g["steps"].add(s.steps)
+
+    def values(xs: set) -> str:
+        return "/".join(f"{x:,}" for x in sorted(xs - {None})) or "the preset's"
+
+    parts = [
+        f"{task.upper()} `{preset}` {values(g['robot'])} robot + {values(g['human'])} human demos, "
+        f"{values(g['steps'])} steps"
+        for (task, preset), g in groups.items()
+    ]
+    trials = values({s.trials for s in specs})
+    seeds = ", ".join(str(x) for x in sorted({s.seed for s in specs}))
+    return f"{'; '.join(parts)}; {trials} trials per run; training seeds {seeds}"
 
 
 def recorded_rows(path: Path, specs: list[RunSpec]) -> dict[str, dict[str, Any]]:
@@ -323,7 +404,11 @@ def run_suite(
     (out / "results.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
     table = markdown_table(suite, rows)
     if pooled:
-        table += "\n\nPooled over seeds (same data, one training seed each):\n\n" + pooled_table(pooled)
+        table += (
+            "\n\nPooled over seeds (same data, one training seed each). `vs baseline`: the score minus that "
+            "of the baseline on the same robot data, paired by seed and evaluation configuration, with a "
+            "Student-t interval over the configurations:\n\n" + pooled_table(pooled)
+        )
     (out / "table.md").write_text(table + "\n")
     plot_suite(out / "plot.png", suite, rows)
     if results_md is not None:
@@ -335,9 +420,8 @@ def run_suite(
         write_json_atomic(
             record, json.loads(json.dumps({"suite": suite, "scale": scale, "rows": rows}, default=str))
         )
-        settings = ", ".join(f"{k}={v}" for k, v in SCALES[scale].__dict__.items())
         body = (
-            f"## {suite}\n\nScale `{scale}` ({settings}). Scores in percent with 95% intervals (Wilson for "
+            f"## {suite}\n\nScale `{scale}`: {scale_summary(every)}. Scores in percent with 95% intervals (Wilson for "
             f"success rates, Student-t for task progress); `paper` is the real-robot figure of the paper.\n"
             f"Reproduce: `traj2action experiment {suite} --scale {scale}`.\n\n{table}\n\n"
             f"![{suite}](results/{suite}.png)\n\n"
