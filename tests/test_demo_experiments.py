@@ -231,18 +231,20 @@ def test_cli_refuses_a_run_dir_of_another_command_without_a_traceback(tmp_path, 
     assert (run / "run.json").read_text() == '{"command": "traj2action train --steps 1"}'  # left as it was
 
 
-def _row(score, **tags):
-    return {"run": "r", "task": "pwb", "robot_demos": 30, "score": score, "ci95": [score / 2, 1.0], **tags}
+def _row(score, run="r", seed=0, **tags):
+    base = {"run": run, "label": run.removesuffix("_s1"), "variant": "baseline", "task": "pwb", "seed": seed}
+    base.update(robot_demos=30, score=score, ci95=[score / 2, 1.0], trials=2, metric="success_rate")
+    return {**base, "per_trial": [score > 0.25, score > 0.5], **tags}
 
 
 @pytest.mark.parametrize(
     "suite, rows",
     [
-        ("scaling", [_row(0.5, human_demos=90, paper=None), _row(0.2, human_demos=0, paper=50.0)]),
+        ("scaling", [_row(0.5, "a", human_demos=90, paper=None), _row(0.2, "b", human_demos=0, paper=50.0)]),
         ("fps", [_row(0.4, human_fps=30, robot_fps=10), _row(0.1, human_fps=10, robot_fps=5)]),
-        ("main", [_row(0.3, paper=48.0)]),
+        ("main", [_row(0.3, paper=48.0), _row(0.5, "r_s1", seed=1, paper=48.0), _row(0.1, "other")]),
     ],
-    ids=["curve", "grid-with-missing-cells", "bars"],
+    ids=["curve", "grid-with-missing-cells", "bars-pooled-over-seeds"],
 )
 def test_every_suite_plots(tmp_path, suite, rows):
     from traj2action.experiments.runner import plot_suite
@@ -288,7 +290,8 @@ def test_seeds_are_pooled_over_their_trials():
         spec = {"name": run, "preset": preset, "variant": variant, "robot": [{"episodes": 5}], "seed": seed}
         spec["tags"] = [["seed", seed]]  # a seed tag (the fidelity suite's) does not split a cell
         score = sum(per_trial) / len(per_trial)
-        base = {"task": "pwb", "metric": "success_rate", "spec": spec, "score": score}
+        base = {"task": "pwb", "metric": "success_rate", "spec": spec, "score": score, "ci95": [0, 1]}
+        base["trials"] = len(per_trial)
         return {**base, "run": run, "label": label, "variant": variant, "seed": seed, "per_trial": per_trial}
 
     rows = [

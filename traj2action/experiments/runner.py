@@ -137,10 +137,11 @@ def paired_difference(rows: list[dict[str, Any]], baseline: list[dict[str, Any]]
     }
 
 
-def pooled_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Rows of one cell (``seedless``) trained from several seeds, pooled: the score over all their trials
-    with its 95% interval, each seed's score, the seed spread (max - min), and the paired difference to the
-    baseline trained on the same robot data, task and preset (``vs_baseline``)."""
+def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every cell of the rows (``seedless``: one run but for its training seed), in the rows' order: the
+    score over all its seeds' trials with its 95% interval, each seed's score, the seed spread (max - min),
+    and the paired difference to the baseline trained on the same robot data, task and preset
+    (``vs_baseline``). A cell of one seed, or of rows without per-trial outcomes, keeps its row's score."""
     from traj2action.eval.metrics import summarise
 
     groups: dict[str, list[dict[str, Any]]] = {}
@@ -155,31 +156,44 @@ def pooled_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     baselines = {robot_cell(rs): rs for rs in groups.values() if rs[0]["variant"] == "baseline"}
     out = []
     for rs in groups.values():
-        if len({r.get("seed") for r in rs}) < 2 or not all(r.get("per_trial") for r in rs):
-            continue
-        metric = rs[0]["metric"]
-        trials = [v for r in rs for v in r["per_trial"]]
-        waypoints = trials if metric == "task_progress" else None
-        s = summarise(metric, [v >= 8 if metric == "task_progress" else v for v in trials], waypoints)
         scores = [r["score"] for r in rs]
+        score, ci, trials = rs[0]["score"], rs[0]["ci95"], rs[0]["trials"]
+        pooled = len({r.get("seed") for r in rs}) > 1 and all(r.get("per_trial") for r in rs)
+        if pooled:
+            metric = rs[0]["metric"]
+            outcomes = [v for r in rs for v in r["per_trial"]]
+            waypoints = outcomes if metric == "task_progress" else None
+            s = summarise(metric, [v >= 8 if metric == "task_progress" else v for v in outcomes], waypoints)
+            score, ci, trials = s["score"], s["score_ci95"], s["trials"]
         baseline = baselines.get(robot_cell(rs))
-        paired = None if baseline is None or baseline is rs else paired_difference(rs, baseline)
+        paired = None
+        if baseline is not None and baseline is not rs and all(r.get("per_trial") for r in (*rs, *baseline)):
+            paired = paired_difference(rs, baseline)
         out.append(
             {
                 "label": rs[0]["label"],
                 "task": rs[0]["task"],
                 "variant": rs[0]["variant"],
+                "robot_demos": rs[0].get("robot_demos"),
+                "human_demos": rs[0].get("human_demos"),
+                "paper": rs[0].get("paper"),
                 "runs": [r["run"] for r in rs],
                 "seeds": [r.get("seed") for r in rs],
                 "seed_scores": scores,
                 "seed_spread": max(scores) - min(scores),
-                "score": s["score"],
-                "ci95": s["score_ci95"],
-                "trials": s["trials"],
+                "score": score,
+                "ci95": ci,
+                "trials": trials,
                 "vs_baseline": paired,
+                "pooled": pooled,
             }
         )
     return out
+
+
+def pooled_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The cells trained from several seeds (``cells``): the pooled table."""
+    return [c for c in cells(rows) if c["pooled"]]
 
 
 def pooled_table(pooled: list[dict[str, Any]]) -> str:
@@ -209,14 +223,14 @@ def pooled_table(pooled: list[dict[str, Any]]) -> str:
 
 def plot_suite(path: Path, suite: str, rows: list[dict[str, Any]]) -> None:
     """Scores with 95% intervals, ours and the paper's where it reports one: success against human demos for
-    ``scaling``, the human x robot fps grid for ``fps``, one bar per run otherwise."""
+    ``scaling``, the human x robot fps grid for ``fps``, one bar per cell (its seeds pooled) otherwise."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     wide = suite not in ("scaling", "fps")
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(rows) + 2) if wide else 5.0, 4))
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(cells(rows)) + 2) if wide else 5.0, 4))
     if suite == "fps":
         _fps_grid(fig, ax, rows)
     else:
@@ -227,18 +241,24 @@ def plot_suite(path: Path, suite: str, rows: list[dict[str, Any]]) -> None:
 
 
 def _scores(ax, suite: str, rows: list[dict[str, Any]]) -> None:
-    """A curve over human demos (``scaling``) or one bar per run, with the paper's figures as markers."""
+    """A curve over human demos (``scaling``) or one bar per cell, each pooled over its seeds (``cells``)
+    with every seed's score as a dot, and the paper's figures as markers."""
+    shown = cells(rows)
     if suite == "scaling":
-        rows = sorted(rows, key=lambda r: r["human_demos"])
-        x = [r["human_demos"] for r in rows]
-        ax.errorbar(x, [100 * r["score"] for r in rows], yerr=_err(rows), fmt="o-", capsize=4, label="ours")
-        ax.set_xlabel(f"human demos ({rows[0]['robot_demos']} robot demos, {rows[0]['task'].upper()})")
+        shown = sorted(shown, key=lambda c: c["human_demos"])
+        x = [c["human_demos"] for c in shown]
+        ax.errorbar(x, [100 * c["score"] for c in shown], yerr=_err(shown), fmt="o-", capsize=4, label="ours")
+        ax.set_xlabel(f"human demos ({shown[0]['robot_demos']} robot demos, {shown[0]['task'].upper()})")
     else:
-        x = list(range(len(rows)))
-        scores = [100 * r["score"] for r in rows]
-        ax.bar(x, scores, yerr=_err(rows), capsize=4, color="#2a7ab9", label="ours (simulation, 95% CI)")
-        ax.set_xticks(x, [r["run"] for r in rows], rotation=60, ha="right", fontsize=8)
-    paper = [(xi, r["paper"]) for xi, r in zip(x, rows, strict=True) if r.get("paper") is not None]
+        x = list(range(len(shown)))
+        scores = [100 * c["score"] for c in shown]
+        ax.bar(x, scores, yerr=_err(shown), capsize=4, color="#2a7ab9", label="ours (simulation, 95% CI)")
+        names = [c["runs"][0] + (f" x{len(c['seeds'])}" if c["pooled"] else "") for c in shown]
+        ax.set_xticks(x, names, rotation=60, ha="right", fontsize=8)
+    seeds = [(xi, 100 * v) for xi, c in zip(x, shown, strict=True) if c["pooled"] for v in c["seed_scores"]]
+    if seeds:
+        ax.plot(*zip(*seeds, strict=True), "o", color="#f28e2b", ms=4, label="one training seed")
+    paper = [(xi, c["paper"]) for xi, c in zip(x, shown, strict=True) if c.get("paper") is not None]
     if paper:
         ax.plot([i for i, _ in paper], [p for _, p in paper], "k_", ms=18, mew=2, label="paper (real robot)")
     ax.set_ylim(0, 100)
