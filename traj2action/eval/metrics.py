@@ -42,6 +42,11 @@ def t_interval(values: Sequence[float], confidence: float = 0.95, lo: float = 0.
     return round(max(lo, mean - half), 6), round(min(hi, mean + half), 6)
 
 
+def waypoint_progress(waypoints: Sequence[int]) -> list[float]:
+    """Each trial's task progress in [0, 1]: waypoints reached, clipped to [0, NUM_WAYPOINTS], over 8."""
+    return [min(NUM_WAYPOINTS, max(0, int(w))) / NUM_WAYPOINTS for w in waypoints]
+
+
 def summarise(metric: str, successes: Sequence[bool], waypoints: Sequence[int] | None = None) -> dict:
     """The summary block of an evaluation report for ``metric`` ('success_rate' or 'task_progress')."""
     n = len(successes)
@@ -59,7 +64,7 @@ def summarise(metric: str, successes: Sequence[bool], waypoints: Sequence[int] |
     if metric == "task_progress":
         if waypoints is None or len(waypoints) != n:
             raise ValueError("task_progress needs one waypoint count per trial")
-        progress = [min(NUM_WAYPOINTS, max(0, int(w))) / NUM_WAYPOINTS for w in waypoints]
+        progress = waypoint_progress(waypoints)
         p_lo, p_hi = t_interval(progress)
         out.update(task_progress=sum(progress) / n, task_progress_ci95=[p_lo, p_hi])
     elif metric != "success_rate":

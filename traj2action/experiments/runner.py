@@ -111,10 +111,10 @@ def seedless(row: dict[str, Any]) -> str:
 
 def trial_scores(row: dict[str, Any]) -> list[float]:
     """Each trial's score in [0, 1]: success, or the fraction of waypoints reached (task progress)."""
-    from traj2action.eval.metrics import NUM_WAYPOINTS
+    from traj2action.eval.metrics import waypoint_progress
 
     if row["metric"] == "task_progress":
-        return [min(NUM_WAYPOINTS, max(0, int(v))) / NUM_WAYPOINTS for v in row["per_trial"]]
+        return waypoint_progress(row["per_trial"])
     return [float(bool(v)) for v in row["per_trial"]]
 
 
@@ -142,7 +142,7 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     score over all its seeds' trials with its 95% interval, each seed's score, the seed spread (max - min),
     and the paired difference to the baseline trained on the same robot data, task and preset
     (``vs_baseline``). A cell of one seed, or of rows without per-trial outcomes, keeps its row's score."""
-    from traj2action.eval.metrics import summarise
+    from traj2action.eval.metrics import NUM_WAYPOINTS, summarise
 
     groups: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
@@ -163,7 +163,9 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             metric = rs[0]["metric"]
             outcomes = [v for r in rs for v in r["per_trial"]]
             waypoints = outcomes if metric == "task_progress" else None
-            s = summarise(metric, [v >= 8 if metric == "task_progress" else v for v in outcomes], waypoints)
+            s = summarise(
+                metric, [v >= NUM_WAYPOINTS if metric == "task_progress" else v for v in outcomes], waypoints
+            )
             score, ci, trials = s["score"], s["score_ci95"], s["trials"]
         baseline = baselines.get(robot_cell(rs))
         paired = None
@@ -204,7 +206,7 @@ def pooled_table(pooled: list[dict[str, Any]]) -> str:
         lo, hi = p["ci95"]
         d = p.get("vs_baseline")
         cells = [
-            p["runs"][0] if p.get("runs") else p["label"],
+            p["runs"][0],
             p["variant"],
             p["task"].upper(),
             ",".join(str(x) for x in p["seeds"]),
@@ -229,21 +231,21 @@ def plot_suite(path: Path, suite: str, rows: list[dict[str, Any]]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    shown = [] if suite == "fps" else cells(rows)
     wide = suite not in ("scaling", "fps")
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(cells(rows)) + 2) if wide else 5.0, 4))
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(shown) + 2) if wide else 5.0, 4))
     if suite == "fps":
         _fps_grid(fig, ax, rows)
     else:
-        _scores(ax, suite, rows)
+        _scores(ax, suite, shown)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def _scores(ax, suite: str, rows: list[dict[str, Any]]) -> None:
+def _scores(ax, suite: str, shown: list[dict[str, Any]]) -> None:
     """A curve over human demos (``scaling``) or one bar per cell, each pooled over its seeds (``cells``)
     with every seed's score as a dot, and the paper's figures as markers."""
-    shown = cells(rows)
     if suite == "scaling":
         shown = sorted(shown, key=lambda c: c["human_demos"])
         x = [c["human_demos"] for c in shown]
