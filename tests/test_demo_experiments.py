@@ -162,6 +162,29 @@ def test_a_suite_run_in_parts_keeps_every_recorded_row_and_retires_stale_ones(tm
     assert record.read_text() == '{"rows": ['  # nothing is rewritten over a damaged record
 
 
+def test_a_change_to_the_hand_retires_the_rows_of_runs_on_human_data_only(tmp_path):
+    import dataclasses
+
+    from traj2action.experiments.runner import recorded_rows
+    from traj2action.experiments.suites import suite_runs
+    from traj2action.sim.collection import SIM_VERSIONS
+
+    specs = {s.name: s for s in suite_runs("zero-shot", "tiny")}
+    robot_only, with_human = specs["zs_baseline"], specs["zs_traj_human"]
+    assert not robot_only.human and with_human.human
+    before = SIM_VERSIONS["robot"]  # what every run recorded before the versions were split
+    rows = [
+        {"run": s.name, "spec": json.loads(json.dumps(dataclasses.asdict(s))), "sim_version": before}
+        for s in (robot_only, with_human)
+    ]
+    record = tmp_path / "zero-shot.json"
+    record.write_text(json.dumps({"rows": rows}))
+    assert list(recorded_rows(record, list(specs.values()))) == ["zs_baseline"]
+    rows[1]["sim_version"] = f"{SIM_VERSIONS['robot']}+{SIM_VERSIONS['human']}"
+    record.write_text(json.dumps({"rows": rows}))
+    assert list(recorded_rows(record, list(specs.values()))) == ["zs_baseline", "zs_traj_human"]
+
+
 def _stamps(root):
     """Modification times of every dataset, checkpoint, run record and evaluation report under ``root``."""
     kept = ("collected.json", "run.json", "report.json", "COMPLETE", "model.safetensors")

@@ -50,6 +50,41 @@ def test_human_is_faster_than_robot():
     assert 2.0 < robot / human < 4.5
 
 
+def _hold_offset(embodiment: str, seed: int) -> np.ndarray:
+    """Where the endpoint holds the PWB bottle, relative to the bottle's origin, once it is lifted 1 cm."""
+    env = make_env("pwb", embodiment=embodiment, image_size=16, render=False)
+    env.reset(seed=seed)
+    expert = make_expert(env, np.random.default_rng(seed))
+    rest = env.body_pos("bottle")[2]
+    while env.body_pos("bottle")[2] < rest + 0.01:
+        env.step(expert.act())
+    return env.agent.state()[:3] - env.body_pos("bottle")
+
+
+def test_a_hand_takes_hold_where_a_hand_grips_and_the_gripper_where_it_must():
+    """The embodiment gap of grasping (Pick.human_grasp): the gripper straddles the bottle's axis at the
+    grasp point, the hand grips its side, at a height that varies between demonstrations."""
+    (grasp,) = make_env("pwb", image_size=16, render=False).task.plan(None)
+    (r_lo, r_hi), (z_lo, z_hi) = grasp.human_grasp
+    robot = np.array([_hold_offset("robot", s) for s in (1, 2)])
+    hand = np.array([_hold_offset("human", s) for s in (1, 2, 3)])
+    assert np.abs(robot[:, :2]).max() < 0.01
+    radius = np.hypot(hand[:, 0], hand[:, 1])
+    assert (radius > r_lo - 0.006).all() and (radius < r_hi + 0.006).all(), radius
+    heights = hand[:, 2] - grasp.grasp_offset[2]
+    assert (heights > z_lo - 0.006).all() and (heights < z_hi + 0.006).all(), heights
+    assert np.ptp(heights) > 0.005  # the height is drawn per demonstration
+
+
+def test_each_embodiment_versions_its_own_data():
+    """A change to the simulated hand retires human data and the runs trained on it, not robot-only runs."""
+    from traj2action.sim.collection import SIM_VERSIONS, sim_version
+
+    robot, human = SIM_VERSIONS["robot"], SIM_VERSIONS["human"]
+    assert sim_version(["robot"]) == robot and sim_version(["human", "human"]) == human
+    assert sim_version(["human", "robot"]) == f"{robot}+{human}" == sim_version(["robot", "human"])
+
+
 @pytest.mark.parametrize("task", ["srp", "spc"])
 def test_waypoints_fire_in_order(task):
     info, history = _demo(task, "robot", 0, options={"config_index": 0})

@@ -80,10 +80,11 @@ class RunSpec:
 
 def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Path:
     """The dataset of ``spec`` under ``data_root``, collected unless a finished copy is there."""
-    from traj2action.sim.collection import SIM_VERSION, collect
+    from traj2action.sim.collection import collect, sim_version
 
     out = Path(data_root) / spec.name
-    if (out / DONE).is_file() and json.loads((out / DONE).read_text()).get("sim_version") == SIM_VERSION:
+    done = out / DONE
+    if done.is_file() and json.loads(done.read_text()).get("sim_version") == sim_version([spec.embodiment]):
         return out
     if out.exists():  # an interrupted collection, or one by an older simulation: start it again
         shutil.rmtree(out)
@@ -106,9 +107,9 @@ def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Pa
 def mark_collected(out: Path, spec: DataSpec, wall_s: float) -> None:
     """Record ``out`` as the finished dataset of ``spec`` under this simulation (``ensure_dataset`` reuses it
     from then on; tests mark generated datasets the same way)."""
-    from traj2action.sim.collection import SIM_VERSION
+    from traj2action.sim.collection import sim_version
 
-    done = {**to_dict(spec), "sim_version": SIM_VERSION, "wall_s": wall_s}
+    done = {**to_dict(spec), "sim_version": sim_version([spec.embodiment]), "wall_s": wall_s}
     (Path(out) / DONE).write_text(json.dumps(done, indent=2) + "\n")
 
 
@@ -129,7 +130,6 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
     """Train the run (or resume it, or skip it if finished); returns its run directory."""
     import shlex
 
-    from traj2action.sim.collection import SIM_VERSION
     from traj2action.train.data import build_training_data, training_config
     from traj2action.train.trainer import train
 
@@ -140,6 +140,7 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
     cmd = train_command(spec, robot, human, out)
     marker = out / "sim_version.json"  # the simulation that made the run's data (datasets are recollected
     # in place when it changes, so the command alone cannot tell)
+    version = run_sim_version(spec)
     if info.is_file():
         saved = json.loads(info.read_text())
         if saved.get("command") != shlex.join(cmd):
@@ -149,17 +150,24 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
             )
         if saved.get("status") == "finished":
             made_by = json.loads(marker.read_text())["sim_version"] if marker.is_file() else None
-            if made_by != SIM_VERSION:
+            if made_by != version:
                 raise RunError(
-                    f"{out} was trained on data of simulation version {made_by} (now {SIM_VERSION}); "
+                    f"{out} was trained on data of simulation version {made_by} (now {version}); "
                     "move it away or pass another --out"
                 )
             return out
     cfg = training_config(spec.preset, robot, spec.variant, spec.overrides, spec.steps, spec.seed)
     data = build_training_data(cfg, robot, human)
     train(cfg, out, data, command=shlex.join(cmd), progress=progress)
-    marker.write_text(json.dumps({"sim_version": SIM_VERSION}) + "\n")
+    marker.write_text(json.dumps({"sim_version": version}) + "\n")
     return out
+
+
+def run_sim_version(spec: RunSpec) -> int | str:
+    """The simulation version of the data ``spec`` trains on (``sim.collection.sim_version``)."""
+    from traj2action.sim.collection import sim_version
+
+    return sim_version(d.embodiment for d in (*spec.robot, *spec.human))
 
 
 def ensure_evaluated(

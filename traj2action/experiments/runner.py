@@ -21,7 +21,7 @@ from traj2action.errors import RunError
 from traj2action.files import read_json_object, write_json_atomic
 from traj2action.parallel import EngineConfig, run_jobs
 
-from .pipeline import RunSpec, ensure_dataset, ensure_evaluated, ensure_trained, result_row
+from .pipeline import RunSpec, ensure_dataset, ensure_evaluated, ensure_trained, result_row, run_sim_version
 from .suites import SCALES, suite_runs
 
 # The paper's reported figures (real-robot results and settings), shipped with the package so that a
@@ -336,31 +336,29 @@ def scale_summary(specs: list[RunSpec]) -> str:
 def recorded_rows(path: Path, specs: list[RunSpec]) -> dict[str, dict[str, Any]]:
     """The rows of the record at ``path`` that still describe one of ``specs``, by run name: same spec and
     same simulation version (a changed suite or simulation retires a row instead of mixing it in)."""
-    from traj2action.sim.collection import SIM_VERSION
-
     if not Path(path).is_file():
         return {}
     rows = read_json_object(path, "results record", RunError).get("rows")
     if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
         raise RunError(f"{path}: a results record needs a list of row objects under 'rows'")
     current = {s.name: json.loads(json.dumps(dataclasses.asdict(s))) for s in specs}
+    version = {s.name: run_sim_version(s) for s in specs}
     kept = {}
     for r in rows:
-        if r.get("sim_version") == SIM_VERSION and current.get(r.get("run")) == r.get("spec"):
-            kept[r["run"]] = r
+        run = r.get("run")
+        if run in current and r.get("sim_version") == version[run] and current[run] == r.get("spec"):
+            kept[run] = r
     return kept
 
 
 def run_cell(suite: str, spec: RunSpec, out: Path, paper: dict, progress: bool = False) -> dict[str, Any]:
     """Train (or reuse) and evaluate one run of the suite; its results row. One job of the suite."""
-    from traj2action.sim.collection import SIM_VERSION
-
     runs = out.parent / spec.shared_with / "runs" if spec.shared_with else out / "runs"
     run = ensure_trained(runs, out.parent / "data", spec, progress=progress)
     report = ensure_evaluated(run, spec, progress=progress)
     row = result_row(run, spec, report)
     row["paper"] = paper_figure(suite, row, paper)
-    row["sim_version"] = SIM_VERSION
+    row["sim_version"] = run_sim_version(spec)
     if suite == "substitution":
         row["collect_reset_min"] = collection_minutes(run)
     return row

@@ -17,6 +17,7 @@ no label teaches a policy to leave its path.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -44,11 +45,24 @@ CAMERAS_META = "meta/cameras.json"
 COLLECTION_META = "meta/sim_collection.json"  # the settings and seeds used, for --resume
 # Modelled reset effort per episode (s): a fixed part (robot: drive the arm back with the SpaceMouse) and
 # a part per object the demonstration moved, which someone has to put back.
-# Bumped whenever the simulation records different demonstrations for the same seed; the experiment
-# pipeline recollects datasets of an older version (2: the servo closes each period's pose error; 3: the
-# state quaternion keeps the sign of constants.STATE_QUAT_REFERENCE's hemisphere; 4: environment-state
-# positions are relative to the endpoint; 5: human episodes record the environment state too).
-SIM_VERSION = 5
+# Bumped, per embodiment, whenever the simulation records different demonstrations for the same seed; the
+# experiment pipeline recollects datasets of an older version and refuses runs trained on one (2: the servo
+# closes each period's pose error; 3: the state quaternion keeps the sign of
+# constants.STATE_QUAT_REFERENCE's hemisphere; 4: environment-state positions are relative to the endpoint;
+# 5: human episodes record the environment state too; human 6: the hand takes hold where a hand grips,
+# ``Pick.human_grasp``).
+SIM_VERSIONS = {"robot": 5, "human": 6}
+
+
+def sim_version(embodiments: Iterable[str]) -> int | str:
+    """The simulation version of data of these embodiments: one embodiment's number, or ``"5+6"`` (robot,
+    then human) for a run on both, so a change to one embodiment retires only the data and runs it made."""
+    used = sorted(set(embodiments), key=list(SIM_VERSIONS).index)
+    if len(used) == 1:
+        return SIM_VERSIONS[used[0]]
+    return "+".join(str(SIM_VERSIONS[e]) for e in used)
+
+
 RESET_BASE_S = {"robot": 8.0, "human": 0.6}
 RESET_PER_OBJECT_S = {"robot": 6.0, "human": 1.5}
 
@@ -214,7 +228,7 @@ def collect(
 
     out_dir = Path(out_dir)
     settings = {
-        "sim_version": SIM_VERSION,
+        "sim_version": sim_version([embodiment]),
         "task": task,
         "embodiment": embodiment,
         "seed": seed,

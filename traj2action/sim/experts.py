@@ -3,7 +3,8 @@
 Both follow a task's pick-and-place plan (:class:`traj2action.sim.tasks.Pick`) as a sequence of
 Cartesian goals and emit what a teleoperator emits: a bounded, low-pass-filtered velocity with
 Ornstein-Uhlenbeck operator noise, and a binary grasp button (+1 close, -1 open). The human profile moves
-about 3x faster and routes every transfer through a random via point, so its paths vary.
+about 3x faster, routes every transfer through a random via point, so its paths vary, and takes hold of
+each object where a hand grips it (``Pick.human_grasp``), not where a gripper must.
 """
 
 from __future__ import annotations
@@ -43,11 +44,19 @@ class ExpertProfile:
     clearance: float = 0.05  # extra height of a carried object above its release height while moving
     grip_wait: float = 0.4  # time to wait after pressing the grasp button
     tolerance: float = 0.006  # m, goal reached
+    free_grasp: bool = False  # take hold where a hand grips (Pick.human_grasp), not at the grasp point
 
 
 ROBOT_PROFILE = ExpertProfile(max_speed=0.16, gain=3.5, smoothing=0.8, noise=0.015)
 HUMAN_PROFILE = ExpertProfile(
-    max_speed=0.5, gain=9.0, smoothing=0.55, noise=0.03, max_rot_speed=2.5, via_offset=0.08, grip_wait=0.15
+    max_speed=0.5,
+    gain=9.0,
+    smoothing=0.55,
+    noise=0.03,
+    max_rot_speed=2.5,
+    via_offset=0.08,
+    grip_wait=0.15,
+    free_grasp=True,
 )
 
 
@@ -89,7 +98,7 @@ class ScriptedExpert:
         """Approach, descend, grasp, lift; then carry above the target, lower, release and retreat."""
         p, env = self.p, self.env
         obj = pick.obj
-        offset = np.asarray(pick.grasp_offset)
+        offset = np.asarray(pick.grasp_offset) + (self._hand_hold(pick) if p.free_grasp else 0.0)
 
         # Goals are read live: objects move while the demonstrator works.
         def grasp() -> np.ndarray:
@@ -98,8 +107,8 @@ class ScriptedExpert:
         def hover() -> np.ndarray:
             return grasp() + _up(p.hover)
 
-        def lift() -> np.ndarray:
-            return env.body_pos(obj) * [1, 1, 0] + _up(offset[2] + LIFT_HEIGHT)
+        def lift() -> np.ndarray:  # straight up from where the hand holds it
+            return grasp() * [1, 1, 0] + _up(offset[2] + LIFT_HEIGHT)
 
         def release() -> np.ndarray:
             return env.body_pos(pick.target) + _up(pick.place_dz)
@@ -122,6 +131,12 @@ class ScriptedExpert:
             _Goal("wait", -1.0, seconds=p.grip_wait),
             _Goal("retreat", -1.0),
         ]
+
+    def _hand_hold(self, pick: Pick) -> np.ndarray:
+        """(3,) this demonstration's offset of the pinch point from the grasp point (``Pick.human_grasp``)."""
+        (r_lo, r_hi), (z_lo, z_hi) = pick.human_grasp
+        r, angle = self.rng.uniform(r_lo, r_hi), self.rng.uniform(-np.pi, np.pi)
+        return np.array([r * np.cos(angle), r * np.sin(angle), self.rng.uniform(z_lo, z_hi)])
 
     def _endpoint(self) -> np.ndarray:
         return self.env.agent.state()[:3].astype(np.float64)

@@ -51,6 +51,11 @@ class Pick:
     ``grasp_offset`` is the grasp point relative to the object origin (world frame); ``target`` names the
     body to put the object on or in (None: lift and hold), ``place_dz`` the object-origin height above the
     target origin at which it is released.
+
+    ``human_grasp`` is where a human takes hold instead: a gripper must straddle the object at its grasp
+    point, a hand grips it wherever it meets it. Each demonstration moves the hand's pinch point from the
+    grasp point by a horizontal distance drawn from the first range (m), in a random direction, and by a
+    height drawn from the second (m).
     """
 
     obj: str
@@ -58,6 +63,7 @@ class Pick:
     target: str | None
     place_dz: float = 0.0
     free_yaw: bool = False  # the object is round: turn the hand to keep its long side clear of neighbours
+    human_grasp: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.0), (0.0, 0.0))
 
 
 class SimView(Protocol):
@@ -187,7 +193,8 @@ class PickWaterBottle(Task):
         )
 
     def plan(self, cfg):
-        return (Pick("bottle", (0.0, 0.0, 0.125), None),)
+        # A hand grips the bottle's side (radius 2.8 cm) anywhere on its upper body.
+        return (Pick("bottle", (0.0, 0.0, 0.125), None, human_grasp=((0.02, 0.03), (-0.06, 0.0))),)
 
     def success(self, view, cfg, reached):
         return _grasped(view, "bottle") and _lifted(view, "bottle", self.lift_height)
@@ -276,7 +283,9 @@ class PickTomatoTray(Task):
         return out
 
     def plan(self, cfg):
-        return (Pick("tomato", (0.0, 0.0, 0.0), f"tray_{cfg.tray}", place_dz=0.075),)
+        # Fingers pinch the tomato (radius 2.8 cm) off its centre, on its side.
+        side = ((0.01, 0.02), (-0.01, 0.01))
+        return (Pick("tomato", (0.0, 0.0, 0.0), f"tray_{cfg.tray}", place_dz=0.075, human_grasp=side),)
 
     def _in_tray(self, view, color: str) -> bool:
         rel = view.body_pos("tomato") - view.body_pos(f"tray_{color}")
@@ -352,7 +361,11 @@ class StackRingsPillar(Task):
 
     def plan(self, cfg):
         grasp = (-RING_RADIUS, 0.0, 0.03)
-        return (Pick("ring_yellow", grasp, "pillar", 0.17), Pick("ring_red", grasp, "pillar", 0.17))
+        rim = ((0.0, 0.01), (-0.01, 0.0))  # fingers pinch the tube near where the gripper would
+        return (
+            Pick("ring_yellow", grasp, "pillar", 0.17, human_grasp=rim),
+            Pick("ring_red", grasp, "pillar", 0.17, human_grasp=rim),
+        )
 
     def _placed(self, view, ring: str) -> bool:
         rel = view.body_pos(ring) - view.body_pos("pillar")
@@ -406,9 +419,10 @@ class StackPaperCups(Task):
 
     def plan(self, cfg):
         grasp = (0.0, 0.0, CUP_HEIGHT - 0.028)
+        wall = ((0.015, 0.03), (-0.02, 0.0))  # a hand grips a cup (radius 3 cm) by its wall
         return (
-            Pick("cup_b", grasp, "cup_a", CUP_HEIGHT + 0.012, free_yaw=True),
-            Pick("cup_c", grasp, "cup_b", CUP_HEIGHT + 0.012, free_yaw=True),
+            Pick("cup_b", grasp, "cup_a", CUP_HEIGHT + 0.012, free_yaw=True, human_grasp=wall),
+            Pick("cup_c", grasp, "cup_b", CUP_HEIGHT + 0.012, free_yaw=True, human_grasp=wall),
         )
 
     def _placed(self, view, cup: str, base: str) -> bool:
