@@ -148,9 +148,10 @@ def test_a_suite_run_in_parts_keeps_every_recorded_row_and_retires_stale_ones(tm
     assert [r["run"] for r in json.loads(record.read_text())["rows"]] == ["zs_baseline", "zs_traj_human"]
     assert "2 of the suite's 2 runs are recorded" in md.read_text()
     # A row whose spec is no longer the suite's (here: other steps) is retired, not mixed in.
-    saved = json.loads(record.read_text())
-    saved["rows"][1]["spec"]["steps"] = 999
-    record.write_text(json.dumps(saved))
+    for path in (record, tmp_path / "b" / "zero-shot" / "results.json"):
+        saved = json.loads(path.read_text())
+        saved["rows"][1]["spec"]["steps"] = 999
+        path.write_text(json.dumps(saved))
     again = run_suite(
         "zero-shot", tmp_path / "b", "tiny", only=["zs_baseline"], results_md=md, progress=False
     )
@@ -160,6 +161,14 @@ def test_a_suite_run_in_parts_keeps_every_recorded_row_and_retires_stale_ones(tm
     with pytest.raises(RunError, match=r"zero-shot\.json: results record is not valid JSON"):
         run_suite("zero-shot", tmp_path / "b", "tiny", only=["zs_baseline"], results_md=md, progress=False)
     assert record.read_text() == '{"rows": ['  # nothing is rewritten over a damaged record
+
+
+def test_a_suite_run_in_parts_without_docs_keeps_every_part_in_its_results_json(tmp_path):
+    run_suite("zero-shot", tmp_path, "tiny", only=["zs_traj_human"], progress=False)
+    run_suite("zero-shot", tmp_path, "tiny", only=["zs_baseline"], progress=False)
+    saved = json.loads((tmp_path / "zero-shot" / "results.json").read_text())
+    assert [r["run"] for r in saved["rows"]] == ["zs_baseline", "zs_traj_human"]
+    assert "zs_traj_human" in (tmp_path / "zero-shot" / "table.md").read_text()
 
 
 def test_a_change_to_the_hand_retires_the_rows_of_runs_on_human_data_only(tmp_path):

@@ -401,8 +401,9 @@ def run_suite(
 ) -> dict[str, Any]:
     """Train and evaluate the suite's runs (skipping finished ones), then write its results, table, plot
     and docs section. ``engine``: where the runs go (``traj2action.parallel``; default: one after another
-    in this process). With ``results_md``, the rows of this call join those of the record beside it
-    (``docs/results/<suite>.json``) that still match the suite, and the tables show them all."""
+    in this process). The rows of this call join those that still match the suite in the output folder's
+    ``results.json`` (a suite run in parts, ``--only``) and, with ``results_md``, in the record beside it
+    (``docs/results/<suite>.json``); the tables show them all."""
     every: list[RunSpec] = suite_runs(suite, scale)
     specs = every
     if only:
@@ -413,15 +414,17 @@ def run_suite(
     out = Path(out) / suite
     paper = load_paper_reference()
     record = None if results_md is None else Path(results_md).parent / "results" / f"{suite}.json"
-    recorded = {} if record is None else recorded_rows(record, every)
     t0 = time.monotonic()
     fresh = {r["run"]: r for r in _run_cells(suite, specs, out, paper, engine, progress)}
+    # Read after the runs, so parts run side by side keep each other's rows (the last to finish sees all).
+    recorded = {} if record is None else recorded_rows(record, every)
+    recorded.update(recorded_rows(out / "results.json", every))
     rows = [fresh.get(s.name) or recorded[s.name] for s in every if s.name in fresh or s.name in recorded]
     pooled = pooled_rows(rows)
     result = {"suite": suite, "scale": scale, "scale_settings": SCALES[scale].__dict__, "rows": rows}
     result.update(pooled=pooled, wall_s=time.monotonic() - t0)
     out.mkdir(parents=True, exist_ok=True)  # a suite whose runs are all shared has no folder of its own yet
-    (out / "results.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
+    write_json_atomic(out / "results.json", json.loads(json.dumps(result, default=str)))
     table = markdown_table(suite, rows)
     if pooled:
         table += (
