@@ -312,6 +312,27 @@ def test_environment_state_prefix_without_images():
         _cfg("traj2action", "use_images=false", "environment_state_dim=0").validate()
 
 
+@pytest.mark.parametrize("variant", ["traj2action", "naive_cotrain"])
+def test_the_embodiment_token_tells_human_rows_from_the_robots_and_inference_is_the_robots(variant):
+    policy, cfg = _policy(variant, "use_images=false", "embodiment_token=true")
+    policy.eval()
+    batch = synthetic_batch(cfg, 4)  # rows 0-1 robot, 2-3 human
+    batch[C.HAS_ACTION] = torch.tensor([True, True, False, False])
+    plain, _ = _policy(variant, "use_images=false")
+    prefix, valid = policy.embed_prefix(batch)
+    assert prefix.shape[1] == plain.embed_prefix(batch)[0].shape[1] + 1 and valid.all()
+    token = prefix[:, cfg.environment_state_tokens]  # (B, W): after the environment-state tokens
+    assert torch.equal(token[0], token[1]) and torch.equal(token[2], token[3])
+    assert not torch.allclose(token[0], token[2])
+    observation = {k: v for k, v in batch.items() if k != C.HAS_ACTION}
+    robot = dict(batch, **{C.HAS_ACTION: torch.ones(4, dtype=torch.bool)})
+    assert torch.equal(policy.embed_prefix(observation)[0], policy.embed_prefix(robot)[0])
+    policy.train()
+    _loss(policy, batch)["loss"].backward()
+    grad = policy.embodiment_embed.weight.grad
+    assert grad is not None and (grad.abs().sum(1) > 0).all()  # both embodiments' embeddings learn
+
+
 def test_a_missing_camera_is_an_all_minus_one_masked_image():
     policy, cfg = _policy()
     policy.eval()

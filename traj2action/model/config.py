@@ -61,6 +61,11 @@ class ModelConfig:
     use_images: bool = True
     environment_state_dim: int = 0  # 0: no environment-state tokens
     environment_state_tokens: int = 4
+    # One more prefix token saying whose demonstration a row is (robot or human; inference is the robot's).
+    # Images show the embodiment; a state preset's prefix does not, so without it a trajectory expert
+    # trained on both plans the same path for both, and where a hand and a gripper take hold differently
+    # (sim.tasks.Pick.human_grasp) the robot is handed the hand's plan. Every variant reads it alike.
+    embodiment_token: bool = False
     # Language: "paligemma" reads tokenizer.json from tokenizer_path; "words" (hashed words, vocab_size ids)
     # and "bytes" (UTF-8) are built in, for models trained from scratch (model/tokenizer.py).
     tokenizer: Literal["paligemma", "words", "bytes"] = "paligemma"

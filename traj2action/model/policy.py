@@ -77,6 +77,8 @@ class Traj2ActionPolicy(nn.Module):
                 self.vision.requires_grad_(False)
         if cfg.environment_state_dim:
             self.env_proj = nn.Linear(cfg.environment_state_dim, cfg.environment_state_tokens * w_vlm)
+        if cfg.embodiment_token:
+            self.embodiment_embed = nn.Embedding(2, w_vlm)  # 0 robot, 1 human
         self.embed_tokens = nn.Embedding(cfg.vocab_size, w_vlm)
         self.vlm = GemmaStack(cfg.vlm)
         self.action_expert = GemmaStack(cfg.expert)
@@ -141,7 +143,8 @@ class Traj2ActionPolicy(nn.Module):
         return self.embed_tokens.weight.device
 
     def embed_prefix(self, obs: Mapping) -> tuple[Tensor, Tensor]:
-        """Images, environment state and language -> tokens (B, Lp, W_vlm) and validity (B, Lp)."""
+        """Images, environment state, the embodiment token and language -> tokens (B, Lp, W_vlm) and
+        validity (B, Lp)."""
         cfg, dev = self.cfg, self._device()
         b = _batch_size(obs)
         embs, valid = [], []
@@ -158,6 +161,12 @@ class Traj2ActionPolicy(nn.Module):
             env = self._norm(C.ENVIRONMENT_STATE, env).to(self.env_proj.weight.dtype)
             embs.append(self.env_proj(env).view(b, cfg.environment_state_tokens, cfg.vlm.width))
             valid.append(torch.ones(b, cfg.environment_state_tokens, dtype=torch.bool, device=dev))
+        if cfg.embodiment_token:  # an observation without has_action (inference) is the robot's
+            human = torch.zeros(b, dtype=torch.long, device=dev)
+            if C.HAS_ACTION in obs:
+                human = (~_get(obs, C.HAS_ACTION, dev).bool().reshape(b)).long()
+            embs.append(self.embodiment_embed(human)[:, None])  # (B, 1, W_vlm)
+            valid.append(torch.ones(b, 1, dtype=torch.bool, device=dev))
         tokens = self.with_tokens(obs)
         ids, mask = tokens[C.LANGUAGE_TOKENS].to(dev), tokens[C.LANGUAGE_MASK].to(dev)
         if ids.ndim != 2 or ids.shape != mask.shape or ids.shape[0] != b:
