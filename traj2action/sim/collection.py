@@ -43,8 +43,6 @@ HUMAN_EXTRA_CAMERAS = ("top", "side_left", "side_right")
 KEYPOINTS_2D_PREFIX = "observation.hand.keypoints_2d."
 CAMERAS_META = "meta/cameras.json"
 COLLECTION_META = "meta/sim_collection.json"  # the settings and seeds used, for --resume
-# Modelled reset effort per episode (s): a fixed part (robot: drive the arm back with the SpaceMouse) and
-# a part per object the demonstration moved, which someone has to put back.
 # Bumped, per embodiment, whenever the simulation records different demonstrations for the same seed; the
 # experiment pipeline recollects datasets of an older version and refuses runs trained on one (2: the servo
 # closes each period's pose error; 3: the state quaternion keeps the sign of
@@ -63,6 +61,8 @@ def sim_version(embodiments: Iterable[str]) -> int | str:
     return "+".join(str(SIM_VERSIONS[e]) for e in used)
 
 
+# Modelled reset effort per episode (s): a fixed part (robot: drive the arm back with the SpaceMouse) and
+# a part per object the demonstration moved, which someone has to put back.
 RESET_BASE_S = {"robot": 8.0, "human": 0.6}
 RESET_PER_OBJECT_S = {"robot": 6.0, "human": 1.5}
 
