@@ -314,9 +314,9 @@ def test_fidelity_suite_is_seeds_of_the_same_data_and_leave_one_out_ablations():
     assert "data.mixing=ratio" in ratio.overrides and not any("human_batch" in o for o in ratio.overrides)
 
 
-def test_seeds_are_pooled_over_their_trials():
+def test_seeds_are_pooled_over_their_trials_and_a_one_seed_cell_keeps_its_paired_difference():
     from traj2action.eval.metrics import t_interval, wilson_interval
-    from traj2action.experiments.runner import pooled_rows, pooled_table
+    from traj2action.experiments.runner import cell_table, compared_cells
 
     def row(run, label, variant, seed, per_trial, preset="sim-state"):
         spec = {"name": run, "preset": preset, "variant": variant, "robot": [{"episodes": 5}], "seed": seed}
@@ -334,9 +334,12 @@ def test_seeds_are_pooled_over_their_trials():
         # the image pair shares the labels but is its own cell, with its own baseline (none here)
         row("img_t", "traj", "traj2action", 0, [True] * 4, preset="sim"),
         row("img_t_s1", "traj", "traj2action", 1, [True] * 4, preset="sim"),
-        row("single", "single", "traj2action", 0, [True], preset="sim-fast"),  # one seed: not pooled
+        row(
+            "single", "single", "traj2action", 0, [True], preset="sim-fast"
+        ),  # one seed, no baseline: not shown
+        row("naive", "naive", "naive_cotrain", 0, [False, False, True, True]),  # one seed beside a baseline
     ]
-    b, t, img = pooled_rows(rows)
+    b, t, img, naive = compared_cells(rows)
     assert b["score"] == 0.5 and b["trials"] == 8 and b["seed_scores"] == [0.75, 0.25]
     assert b["seed_spread"] == 0.5 and tuple(b["ci95"]) == wilson_interval(4, 8)
     assert b["vs_baseline"] is None and img["vs_baseline"] is None and img["runs"] == ["img_t", "img_t_s1"]
@@ -344,8 +347,10 @@ def test_seeds_are_pooled_over_their_trials():
     per_config = [-0.5, 0.5, 0.0, 0.5]
     assert t["vs_baseline"]["diff"] == 0.125 and t["vs_baseline"]["per_seed"] == [0.25, 0.0]
     assert tuple(t["vs_baseline"]["ci95"]) == t_interval(per_config, lo=-1.0, hi=1.0)
-    table = pooled_table([b, t])
-    assert "75 / 25" in table and "+12.5 [" in table and "+25 / +0" in table
+    assert not naive["pooled"] and naive["score"] == 0.5 and naive["vs_baseline"]["per_seed"] == [-0.25]
+    assert tuple(naive["vs_baseline"]["ci95"]) == t_interval([-1.0, -1.0, 0.0, 1.0], lo=-1.0, hi=1.0)
+    table = cell_table([b, t, naive])
+    assert "75 / 25" in table and "+12.5 [" in table and "+25 / +0" in table and "-25.0 [" in table
 
 
 def test_a_suite_on_ray_equals_the_serial_run(tmp_path):

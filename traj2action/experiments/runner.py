@@ -193,16 +193,17 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def pooled_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The cells trained from several seeds (``cells``): the pooled table."""
-    return [c for c in cells(rows) if c["pooled"]]
+def compared_cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The cells (``cells``) that say more than their rows: those trained from several seeds, and those
+    with a paired difference to their baseline (a one-seed cell's difference is nowhere else)."""
+    return [c for c in cells(rows) if c["pooled"] or c["vs_baseline"] is not None]
 
 
-def pooled_table(pooled: list[dict[str, Any]]) -> str:
-    head = ["run", "variant", "task", "seeds", "per seed", "pooled (95% CI)", "trials", "seed spread"]
+def cell_table(shown: list[dict[str, Any]]) -> str:
+    head = ["run", "variant", "task", "seeds", "per seed", "over seeds (95% CI)", "trials", "seed spread"]
     head += ["vs baseline, paired (95% CI)", "per seed"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for p in pooled:
+    for p in shown:
         lo, hi = p["ci95"]
         d = p.get("vs_baseline")
         cells = [
@@ -420,17 +421,18 @@ def run_suite(
     recorded = {} if record is None else recorded_rows(record, every)
     recorded.update(recorded_rows(out / "results.json", every))
     rows = [fresh.get(s.name) or recorded[s.name] for s in every if s.name in fresh or s.name in recorded]
-    pooled = pooled_rows(rows)
+    shown = compared_cells(rows)
     result = {"suite": suite, "scale": scale, "scale_settings": SCALES[scale].__dict__, "rows": rows}
-    result.update(pooled=pooled, wall_s=time.monotonic() - t0)
+    result.update(cells=shown, wall_s=time.monotonic() - t0)
     out.mkdir(parents=True, exist_ok=True)  # a suite whose runs are all shared has no folder of its own yet
     write_json_atomic(out / "results.json", json.loads(json.dumps(result, default=str)))
     table = markdown_table(suite, rows)
-    if pooled:
+    if shown:
         table += (
-            "\n\nPooled over seeds (same data, one training seed each). `vs baseline`: the score minus that "
-            "of the baseline on the same robot data, paired by seed and evaluation configuration, with a "
-            "Student-t interval over the configurations:\n\n" + pooled_table(pooled)
+            "\n\nCells: one run but for its training seed, its seeds pooled over their trials (same data, one "
+            "training seed each). `vs baseline`: the score minus that of the baseline on the same robot data, "
+            "paired by seed and evaluation configuration, with a Student-t interval over the configurations "
+            "(for a one-seed cell, that seed's configurations):\n\n" + cell_table(shown)
         )
     (out / "table.md").write_text(table + "\n")
     plot_suite(out / "plot.png", suite, rows)
