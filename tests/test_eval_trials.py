@@ -175,3 +175,48 @@ def test_trials_of_several_prompts_are_also_scored_per_prompt():
     assert summary["by_prompt"]["yellow"]["trials"] == 3
     assert "by_prompt" not in summary_of(rows[:3], "success_rate")  # one prompt: nothing to split
     assert "by_prompt" not in summary_of([{"success": True}], "success_rate")  # robots without a prompt
+
+
+def test_a_failed_trial_says_what_happened_to_the_object():
+    """A trial that left the bottle standing, one that knocked it over, and the scripted operator's
+    success: each row says which (``failure``), from the simulation's trace of the bottle, and the summary
+    counts the kinds; a robot that reports no trace gets none."""
+    from traj2action.eval.evaluate import make_sim_robot
+    from traj2action.eval.metrics import FAILURE_KINDS
+    from traj2action.sim.experts import make_expert
+
+    robot = make_sim_robot("pwb", 16, 10.0)
+    robot.connect()
+    experts = {}
+
+    def policy(obs):
+        env = robot.env
+        k = env.config.index
+        if k == 0:  # stand still, gripper open
+            return {C.ACTION: np.tile([0, 0, 0, 0, 0, 0, -1.0], (H, 1))}
+        if k == 1:  # down beside the bottle, then sweep through it, gripper open
+            b, ee = env.body_pos("bottle"), obs[C.STATE][:3]
+            low = ee[2] < 0.07
+            goal = np.array([b[0] + 0.2, b[1], 0.05]) if low else np.array([b[0] - 0.1, b[1], 0.05])
+            return {C.ACTION: np.array([[*np.clip(goal - ee, -0.02, 0.02), 0, 0, 0, -1.0]])}
+        if k not in experts:
+            experts[k] = make_expert(env, np.random.default_rng(k))
+        return {C.ACTION: experts[k].act()[None]}
+
+    try:
+        cfg = EvalConfig(configs=(0, 1, 2), max_steps=120, execute_steps=1, videos=0)
+        rows, _, _ = run_trials(
+            robot, policy, "pwb", "success_rate", cfg, progress=False, policy_images=False
+        )
+    finally:
+        robot.disconnect()
+    still, swept, scripted = rows
+    assert still["failure"] == "not_moved" and still["object"]["shift_m"] < 0.005
+    assert swept["failure"] in ("pushed", "toppled") and swept["object"]["shift_m"] > 0.02
+    assert not swept["object"]["held"]
+    assert scripted["success"] and scripted["failure"] is None
+    assert scripted["object"]["held"] and scripted["object"]["lift_m"] > 0.1
+    failures = summary_of(rows, "success_rate")["failures"]
+    assert list(failures) == list(FAILURE_KINDS) and sum(failures.values()) == 2
+    assert failures["not_moved"] == 1
+    assert "failures" not in summary_of([{"success": False}], "success_rate")

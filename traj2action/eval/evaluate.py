@@ -21,7 +21,7 @@ from traj2action.config import frozen
 from traj2action.robot.control_loop import EpisodeRecord, LoopConfig, PolicyFn, run_episode
 from traj2action.robot.interfaces import Robot
 
-from .metrics import summarise
+from .metrics import FAILURE_KINDS, failure_kind, summarise
 
 NUM_CONFIGS = C.NUM_EVAL_CONFIGS
 START_SEED = 10_000
@@ -141,12 +141,8 @@ def run_trials(
         record = run_episode(target, policy_fn, loop)
         if target.frames:
             videos[k] = target.frames
-        row = {
-            "config_index": k,
-            "prompt": target.prompt,
-            **record.summary(),
-            "wall_s": time.monotonic() - t0,
-        }
+        row = {"config_index": k, "prompt": target.prompt, **record.summary()}
+        row.update(failure=failure_kind(row["object"], row["success"]), wall_s=time.monotonic() - t0)
         rows.append(row)
         records.append(record)
         successes += bool(row["success"])
@@ -168,6 +164,9 @@ def summary_of(rows: Sequence[Mapping[str, Any]], metric: str) -> dict[str, Any]
     prompt's trials under ``by_prompt``, since the pooled number hides which target the policy learned."""
     waypoints = [r.get("waypoints") or 0 for r in rows] if metric == "task_progress" else None
     summary = summarise(metric, [bool(r["success"]) for r in rows], waypoints)
+    kinds = [r.get("failure") for r in rows if not r["success"]]
+    if any(kinds):  # a simulated robot says what happened to the object
+        summary["failures"] = {k: kinds.count(k) for k in FAILURE_KINDS}
     prompts = sorted({r["prompt"] for r in rows if r.get("prompt") is not None})
     if len(prompts) > 1:
         summary["by_prompt"] = {

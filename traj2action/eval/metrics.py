@@ -8,7 +8,8 @@ clipped to [0, 1].
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 from scipy import stats as sps
 
@@ -45,6 +46,26 @@ def t_interval(values: Sequence[float], confidence: float = 0.95, lo: float = 0.
 def waypoint_progress(waypoints: Sequence[int]) -> list[float]:
     """Each trial's task progress in [0, 1]: waypoints reached, clipped to [0, NUM_WAYPOINTS], over 8."""
     return [min(NUM_WAYPOINTS, max(0, int(w))) / NUM_WAYPOINTS for w in waypoints]
+
+
+# why a trial failed, in the order they are tested: knocked over; held at some step, then slipped,
+# dropped or not lifted far enough; moved without being held; left where it stood
+FAILURE_KINDS = ("toppled", "held", "pushed", "not_moved")
+PUSHED_M = 0.02  # m: a first object shifted this far without being held was pushed
+TOPPLED_DEG = 45.0
+
+
+def failure_kind(obj: Mapping[str, Any] | None, success: bool) -> str | None:
+    """Why a failed trial failed, from what happened to the first object the task picks (the simulation's
+    ``info["object"]``: held at any step, its largest shift, lift and tilt): the first of
+    ``FAILURE_KINDS`` that applies. None for a success or a robot that does not report it."""
+    if success or not obj:
+        return None
+    if obj["tilt_deg"] > TOPPLED_DEG:
+        return "toppled"
+    if obj["held"]:
+        return "held"
+    return "pushed" if obj["shift_m"] > PUSHED_M else "not_moved"
 
 
 def summarise(metric: str, successes: Sequence[bool], waypoints: Sequence[int] | None = None) -> dict:

@@ -146,6 +146,7 @@ class EpisodeRecord:
             "stop_reason": self.stop_reason,
             "success": self.success,
             "waypoints": self.info.get("waypoints"),
+            "object": self.info.get("object"),
             "steps": len(self.sent),
             "hold_steps": sum(bool(s["hold"]) for s in self.steps),
             "chunks": len(self.chunks),

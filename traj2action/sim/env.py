@@ -184,6 +184,9 @@ class SimEnv(gym.Env):
         self._settle()
         self.steps, self.waypoints_reached = 0, 0
         self._contacts, self._finger_contacts = set(), {}
+        first = self.task.plan(cfg)[0].obj
+        self._trace = {"name": first, "start": self.body_pos(first).copy(), "held": False}
+        self._trace.update(shift_m=0.0, lift_m=0.0, tilt_deg=0.0)
         return self.observe(self.render_images), self._info(success=False, failed=False)
 
     def step(self, action):
@@ -202,6 +205,7 @@ class SimEnv(gym.Env):
         else:
             self._step_hand(a, dt)
         self.steps += 1
+        self._update_trace()
         self.waypoints_reached = self.task.waypoints(self, self.config, self.waypoints_reached)
         success = bool(self.task.success(self, self.config, self.waypoints_reached))
         failed = bool(self.task.failed(self, self.config))
@@ -271,8 +275,22 @@ class SimEnv(gym.Env):
             self._renderer = None
 
     # -- internals -----------------------------------------------------------------------------------
+    def _update_trace(self) -> None:
+        """What has happened to the first object the task picks, so far this episode: held at any step,
+        and the largest horizontal shift from its start, lift above its rest height and tilt (why a
+        trial failed: ``eval.metrics.failure_kind``)."""
+        t, name = self._trace, self._trace["name"]
+        pos, (x, y, _, _) = self.body_pos(name), self.body_quat(name)
+        t["held"] = t["held"] or self.holding(name)
+        t["shift_m"] = max(t["shift_m"], float(np.linalg.norm(pos[:2] - t["start"][:2])))
+        t["lift_m"] = max(t["lift_m"], float(pos[2] - self.rest_z(name)))
+        up = 1.0 - 2.0 * (x * x + y * y)  # the body z axis's world z component
+        t["tilt_deg"] = max(t["tilt_deg"], math.degrees(math.acos(min(1.0, max(-1.0, up)))))
+
     def _info(self, success: bool, failed: bool) -> dict:
+        trace = {k: v for k, v in self._trace.items() if k != "start"}
         return {
+            "object": {k: round(v, 4) if isinstance(v, float) else v for k, v in trace.items()},
             "success": success,
             "failed": failed,
             "waypoints": self.waypoints_reached,
