@@ -63,13 +63,15 @@ def _hold_offset(embodiment: str, seed: int) -> np.ndarray:
 
 def test_a_hand_takes_hold_where_a_hand_grips_and_the_gripper_where_it_must():
     """The embodiment gap of grasping (Pick.human_grasp): the gripper straddles the bottle's axis at the
-    grasp point, the hand grips its side, at a height that varies between demonstrations."""
+    grasp point, the hand grips it off the axis (its endpoint inside the bottle), at a height that varies
+    between demonstrations."""
     (grasp,) = make_env("pwb", image_size=16, render=False).task.plan(None)
     (r_lo, r_hi), (z_lo, z_hi) = grasp.human_grasp
     robot = np.array([_hold_offset("robot", s) for s in (1, 2)])
     hand = np.array([_hold_offset("human", s) for s in (1, 2, 3)])
     assert np.abs(robot[:, :2]).max() < 0.01
     radius = np.hypot(hand[:, 0], hand[:, 1])
+    assert r_hi < 0.028 / 2 + 1e-9  # thumb and index opposed: the midpoint of their tips is inside the bottle
     assert (radius > r_lo - 0.006).all() and (radius < r_hi + 0.006).all(), radius
     heights = hand[:, 2] - grasp.grasp_offset[2]
     assert (heights > z_lo - 0.006).all() and (heights < z_hi + 0.006).all(), heights

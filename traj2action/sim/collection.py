@@ -48,12 +48,12 @@ COLLECTION_META = "meta/sim_collection.json"  # the settings and seeds used, for
 # closes each period's pose error; 3: the state quaternion keeps the sign of
 # constants.STATE_QUAT_REFERENCE's hemisphere; 4: environment-state positions are relative to the endpoint;
 # 5: human episodes record the environment state too; human 6: the hand takes hold where a hand grips,
-# ``Pick.human_grasp``).
-SIM_VERSIONS = {"robot": 5, "human": 6}
+# ``Pick.human_grasp``; human 7: PWB's and PTT's hands grip with thumb and index opposed, ``OPPOSED_PINCH``).
+SIM_VERSIONS = {"robot": 5, "human": 7}
 
 
 def sim_version(embodiments: Iterable[str]) -> int | str:
-    """The simulation version of data of these embodiments: one embodiment's number, or ``"5+6"`` (robot,
+    """The simulation version of data of these embodiments: one embodiment's number, or ``"5+7"`` (robot,
     then human) for a run on both, so a change to one embodiment retires only the data and runs it made."""
     used = sorted(set(embodiments), key=list(SIM_VERSIONS).index)
     if len(used) == 1:

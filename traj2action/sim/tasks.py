@@ -166,6 +166,13 @@ def _grasped(view: SimView, name: str) -> bool:
     return view.holding(name) and _lifted(view, name, 0.01)
 
 
+# The hand's endpoint is the midpoint of the thumb and index tips. Fingers in opposition on a round object
+# of radius R, their contacts at 120-180 degrees apart around it, put it R cos(angle / 2) <= R / 2 from the
+# axis: at most 1.4 cm for the 2.8 cm bottle and tomato (human data 7; 6 put it on the surface, 2-3 cm
+# out, as if both fingertips touched one point).
+OPPOSED_PINCH = 0.014
+
+
 # -- PWB -------------------------------------------------------------------------------------------------
 class PickWaterBottle(Task):
     name = "pwb"
@@ -193,8 +200,9 @@ class PickWaterBottle(Task):
         )
 
     def plan(self, cfg):
-        # A hand grips the bottle's side (radius 2.8 cm) anywhere on its upper body.
-        return (Pick("bottle", (0.0, 0.0, 0.125), None, human_grasp=((0.02, 0.03), (-0.06, 0.0))),)
+        # A hand grips the bottle (radius 2.8 cm) anywhere on its upper body, thumb against fingers: the
+        # endpoint, the midpoint of thumb and index tips, lies inside the bottle (``OPPOSED_PINCH``).
+        return (Pick("bottle", (0.0, 0.0, 0.125), None, human_grasp=((0.0, OPPOSED_PINCH), (-0.06, 0.0))),)
 
     def success(self, view, cfg, reached):
         return _grasped(view, "bottle") and _lifted(view, "bottle", self.lift_height)
@@ -283,8 +291,8 @@ class PickTomatoTray(Task):
         return out
 
     def plan(self, cfg):
-        # Fingers pinch the tomato (radius 2.8 cm) off its centre, on its side.
-        side = ((0.01, 0.02), (-0.01, 0.01))
+        # Thumb and index pinch the tomato (radius 2.8 cm) from opposite sides (``OPPOSED_PINCH``).
+        side = ((0.0, OPPOSED_PINCH), (-0.01, 0.01))
         return (Pick("tomato", (0.0, 0.0, 0.0), f"tray_{cfg.tray}", place_dz=0.075, human_grasp=side),)
 
     def _in_tray(self, view, color: str) -> bool:
