@@ -334,9 +334,8 @@ def test_seeds_are_pooled_over_their_trials_and_a_one_seed_cell_keeps_its_paired
         # the image pair shares the labels but is its own cell, with its own baseline (none here)
         row("img_t", "traj", "traj2action", 0, [True] * 4, preset="sim"),
         row("img_t_s1", "traj", "traj2action", 1, [True] * 4, preset="sim"),
-        row(
-            "single", "single", "traj2action", 0, [True], preset="sim-fast"
-        ),  # one seed, no baseline: not shown
+        # one seed and no baseline: not shown
+        row("single", "single", "traj2action", 0, [True], preset="sim-fast"),
         row("naive", "naive", "naive_cotrain", 0, [False, False, True, True]),  # one seed beside a baseline
     ]
     b, t, img, naive = compared_cells(rows)

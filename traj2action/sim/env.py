@@ -24,7 +24,7 @@ from traj2action.constants import (
     STATE_DIM,
     TRAJECTORY_STATE,
 )
-from traj2action.geometry import axis_angle_to_quat, quat_multiply
+from traj2action.geometry import axis_angle_to_quat, quat_multiply, quat_to_matrix
 from traj2action.sim.hand_agent import Hand, hand_xml
 from traj2action.sim.panda import DOWN_QUAT, FINGER_OPEN, HOME_QPOS, Panda
 from traj2action.sim.scene import ALL_CAMERAS, CAMERA_FOVY, STATIC_CAMERAS, build_xml, panda_xml
@@ -185,8 +185,8 @@ class SimEnv(gym.Env):
         self.steps, self.waypoints_reached = 0, 0
         self._contacts, self._finger_contacts = set(), {}
         first = self.task.plan(cfg)[0].obj
-        self._trace = {"name": first, "start": self.body_pos(first).copy(), "held": False}
-        self._trace.update(shift_m=0.0, lift_m=0.0, tilt_deg=0.0)
+        self._trace_start = self.body_pos(first)
+        self._trace = {"name": first, "held": False, "shift_m": 0.0, "lift_m": 0.0, "tilt_deg": 0.0}
         return self.observe(self.render_images), self._info(success=False, failed=False)
 
     def step(self, action):
@@ -280,17 +280,16 @@ class SimEnv(gym.Env):
         and the largest horizontal shift from its start, lift above its rest height and tilt (why a
         trial failed: ``eval.metrics.failure_kind``)."""
         t, name = self._trace, self._trace["name"]
-        pos, (x, y, _, _) = self.body_pos(name), self.body_quat(name)
+        pos = self.body_pos(name)
+        up = quat_to_matrix(self.body_quat(name))[2, 2]  # the body z axis's world z component
         t["held"] = t["held"] or self.holding(name)
-        t["shift_m"] = max(t["shift_m"], float(np.linalg.norm(pos[:2] - t["start"][:2])))
-        t["lift_m"] = max(t["lift_m"], float(pos[2] - self.rest_z(name)))
-        up = 1.0 - 2.0 * (x * x + y * y)  # the body z axis's world z component
-        t["tilt_deg"] = max(t["tilt_deg"], math.degrees(math.acos(min(1.0, max(-1.0, up)))))
+        t["shift_m"] = max(t["shift_m"], round(float(np.linalg.norm(pos[:2] - self._trace_start[:2])), 4))
+        t["lift_m"] = max(t["lift_m"], round(float(pos[2] - self.rest_z(name)), 4))
+        t["tilt_deg"] = max(t["tilt_deg"], round(math.degrees(math.acos(np.clip(up, -1.0, 1.0))), 4))
 
     def _info(self, success: bool, failed: bool) -> dict:
-        trace = {k: v for k, v in self._trace.items() if k != "start"}
         return {
-            "object": {k: round(v, 4) if isinstance(v, float) else v for k, v in trace.items()},
+            "object": dict(self._trace),
             "success": success,
             "failed": failed,
             "waypoints": self.waypoints_reached,
