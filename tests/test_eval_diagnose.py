@@ -210,6 +210,32 @@ def test_plan_errors_by_hand():
     assert torch.isnan(all_pad["ade_cm"]).all() and torch.isnan(all_pad["fde_cm"]).all()
 
 
+def test_a_chunk_phase_is_read_from_its_gripper_commands():
+    action = torch.zeros(4, 6, 7)
+    action[..., 6] = -1.0  # open throughout: approach
+    action[1, 2:, 6] = 1.0  # closes at step 2, inside a 3-step window: grasp
+    action[2, :, 6] = 1.0  # closed from the first step: hold
+    action[3, 4:, 6] = 1.0  # closes at step 4, after the window: still approach
+    assert dg.chunk_phase(action, 3).tolist() == [0, 1, 2, 0]
+    assert dg.chunk_phase(action, 6).tolist() == [0, 1, 2, 1]
+    action[0, 1, 6] = C.GRIPPER_CLOSE_ABOVE  # at the threshold: not yet closed
+    assert dg.chunk_phase(action, 6)[0] == 0
+
+
+def test_the_phases_split_the_action_errors_without_losing_a_frame(data):
+    policy = _policy()
+    rep = dg.diagnose(policy, _samples(data, policy, "held_out"), SMALL)
+    tf, by_phase = rep["teacher_forcing"], rep["teacher_forcing"]["by_phase"]
+    for mode in dg.TRAJECTORY_MODES:
+        parts = [by_phase[k][mode] for k in dg.PHASES]
+        assert sum(p["samples"] for p in parts) == tf["prefix_kept"][mode]["samples"] == 8
+        weighted = sum(p["action_mse"] * p["samples"] for p in parts if p["samples"]) / 8
+        assert weighted == pytest.approx(tf["prefix_kept"][mode]["action_mse"], rel=1e-4)
+    assert set(rep["summary"]["action_mse_plan_by_phase"]) == set(dg.PHASES)
+    with pytest.raises(ValueError, match="grasp_window_s must be > 0"):
+        dg.diagnose(policy, _samples(data, policy, "held_out"), dg.DiagnoseConfig(grasp_window_s=0))
+
+
 def test_baseline_checkpoint_gives_nulls_with_reasons(data, tmp_path):
     policy = _policy("baseline")
     save_pretrained(policy, tmp_path / "baseline")  # a bare pretrained folder is a checkpoint too
@@ -221,6 +247,7 @@ def test_baseline_checkpoint_gives_nulls_with_reasons(data, tmp_path):
     assert rep["teacher_forcing"]["prefix_kept"]["noise"] is None
     assert all(v is None for v in rep["teacher_forcing"]["prefix_dropped"].values())
     assert rep["plan_quality"] is None and rep["plan_sensitivity"] is None
+    assert all(rep["teacher_forcing"]["by_phase"][k]["noise"] is None for k in dg.PHASES)
     assert rep["samples"] == {"robot": 8, "human": 0}
     reasons = rep["null_reasons"]
     for key in ("plan_quality", "plan_sensitivity", "teacher_forcing.prefix_kept.noise", "closed_loop"):

@@ -39,6 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=256, help="frames per embodiment (seeded draw)")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--num-steps", type=int, help="Euler steps (default: the checkpoint's)")
+    p.add_argument(
+        "--grasp-window-s", type=float, default=0.5, help="by_phase: a chunk closing within this is 'grasp'"
+    )
     p.add_argument("--trials", type=int, default=0, help="closed-loop trials in simulation (needs --task)")
     p.add_argument("--task", help="pwb, ptt, srp or spc (for --trials)")
     p.add_argument("--out", type=Path, help="output folder (default: CHECKPOINT/diagnose)")
@@ -65,6 +68,7 @@ def _run(args: argparse.Namespace) -> int:
         seed=args.seed,
         episodes=args.episodes,
         num_steps=args.num_steps,
+        grasp_window_s=args.grasp_window_s,
         autocast="bf16" if args.bf16 else "none",
     )
     if args.threads > 0:

@@ -14,6 +14,10 @@ the checkpoint was **not** trained on: on training episodes every figure looks b
     and ``ee_final_error_cm`` (the summed position deltas of the chunk against the ground truth's, mean
     over steps / at the last step). A policy that uses its plan does worse with ``noise`` than with
     ``plan``; one whose ``ground_truth`` error is far below ``plan`` is limited by its planner.
+    ``by_phase`` splits the prefix-kept figures by what the dataset's own chunk does with the gripper
+    (``PHASES``): ``grasp`` (it closes within ``grasp_window_s``: the last moments before the grasp, where
+    the gripper must be placed to the centimetre), ``hold`` (closed at its first step) and ``approach``
+    (every other frame). A chunk (50 steps at 10 Hz) outlasts a PWB approach, so the window is shorter.
 ``plan_quality`` (robot and human frames, separately)
     The sampled plan against the ground-truth trajectory over its non-padded steps: ``ade_cm`` (mean
     distance), ``fde_cm`` (at the last non-padded step), and ``plan_jitter_cm`` vs
@@ -60,6 +64,7 @@ REPORT = "diagnose.json"
 PLOT = "diagnose.png"
 TRAJECTORY_MODES = ("plan", "ground_truth", "noise")
 PREFIX_MODES = ("prefix_kept", "prefix_dropped")
+PHASES = ("approach", "grasp", "hold")
 # summary.follows_plan: a trajectory swap moves the action velocity by at least this fraction of what an
 # observation swap does (at t = 0.5, prefix kept). A reading aid, not a law: look at the figures.
 FOLLOWS_PLAN_RATIO = 0.25
@@ -88,6 +93,7 @@ class DiagnoseConfig:
     num_steps: int | None = None  # Euler steps; None: the checkpoint's
     autocast: Literal["none", "bf16"] = "none"
     plot_samples: int = 3  # samples per embodiment kept for the plot
+    grasp_window_s: float = 0.5  # by_phase: a frame is in ``grasp`` when its chunk closes within this
 
 
 # ----- data ---------------------------------------------------------------------------------------------
@@ -303,6 +309,15 @@ def action_errors(policy, pred: Tensor, true: Tensor) -> dict[str, Tensor]:
     }
 
 
+def chunk_phase(action: Tensor, window: int) -> Tensor:
+    """(B,) index into ``PHASES`` of each raw action chunk (B, H, 7), read from its gripper commands with
+    the executor's close threshold: closed at the first step (hold), closing within its first ``window``
+    steps (grasp), later or never (approach)."""
+    closed = action[..., 6] > C.GRIPPER_CLOSE_ABOVE
+    phase = torch.where(closed[:, :window].any(1), 1, 0)
+    return torch.where(closed[:, 0], 2, phase)
+
+
 def plan_errors(plan: Tensor, true: Tensor, is_pad: Tensor) -> dict[str, Tensor]:
     """Per sample (B,), NaN where undefined: ade_cm, fde_cm, plan_jitter_cm, ground_truth_jitter_cm.
 
@@ -437,10 +452,12 @@ def _mean_sem(values: np.ndarray) -> tuple[float | None, float | None, int]:
     return _num(float(v.mean())), _num(sem) if sem is not None else None, len(v)
 
 
-def _group(acc: _Acc, prefix: str, names: Sequence[str]) -> dict[str, Any]:
+def _group(acc: _Acc, prefix: str, names: Sequence[str], rows: np.ndarray | None = None) -> dict[str, Any]:
+    """Mean and standard error of each per-sample figure ``prefix.name``, over ``rows`` (a mask) or all."""
     out: dict[str, Any] = {}
     for name in names:
-        mean, sem, n = _mean_sem(acc.get(f"{prefix}.{name}"))
+        values = acc.get(f"{prefix}.{name}")
+        mean, sem, n = _mean_sem(values if rows is None else values[rows])
         out["samples"] = max(out.get("samples", 0), n)
         out[name], out[f"{name}_sem"] = mean, sem
     return out
@@ -479,6 +496,8 @@ def _example(kind: str, index: int, batch: Mapping, j: int, plan: Tensor | None)
 def _robot_figures(policy, batch, out, na, nt, steps, acc: _Acc, cfg: DiagnoseConfig, shared) -> None:
     """Teacher forcing, plan/action agreement and plan sensitivity of one batch of robot frames."""
     true = batch[C.ACTION]
+    window = max(1, round(cfg.grasp_window_s * policy.cfg.control_hz))
+    acc.add("teacher_forcing", {"phase": chunk_phase(true, window)})
     acc.add("teacher_forcing.prefix_kept.plan", action_errors(policy, out["action"], true))
     if not policy.cfg.has_trajectory_expert:
         return
@@ -517,6 +536,8 @@ def diagnose(
     the contract's form, raw units): a JSON-ready dict. ``indices`` ({"robot", "human"} item indices)
     defaults to :func:`select_indices`; ``progress`` wraps the batch iterator (e.g. ``tqdm``)."""
     cfg = cfg or DiagnoseConfig()
+    if not cfg.grasp_window_s > 0:
+        raise ValueError(f"grasp_window_s must be > 0 seconds, got {cfg.grasp_window_s}")
     mcfg, dev = policy.cfg, _device(policy)
     indices = indices if indices is not None else select_indices(samples, cfg)
     robot_idx, human_idx = (np.asarray(indices.get(k, []), np.int64) for k in ("robot", "human"))
@@ -577,6 +598,17 @@ def _report(acc: _Acc, policy, cfg: DiagnoseConfig, steps: int, n_robot: int, n_
                 reasons[name] = no_expert
             else:
                 tf[prefix][mode] = _group(acc, name, action_names)
+    phase = acc.get("teacher_forcing.phase")
+    by_phase: dict[str, Any] = {
+        "phases": "by the dataset chunk's gripper, prefix kept (module docstring)",
+        "grasp_window_s": cfg.grasp_window_s,
+    }
+    for i, kind in enumerate(PHASES):
+        by_phase[kind] = {}
+        for mode in TRAJECTORY_MODES:
+            name, kept = f"teacher_forcing.prefix_kept.{mode}", tf["prefix_kept"][mode]
+            by_phase[kind][mode] = None if kept is None else _group(acc, name, action_names, phase == i)
+    tf["by_phase"] = by_phase
 
     pq: dict[str, Any] | None = None
     if not expert:
@@ -698,8 +730,18 @@ def _summary(report: Mapping[str, Any]) -> dict[str, Any]:
             f"ground-truth trajectory tokens change it by {mse['ground_truth'] / mse['plan'] - 1:+.1%} "
             "(a large drop would mean a better plan gives better actions)"
         )
+    by_phase = report["teacher_forcing"]["by_phase"]
+    phase_mse = {k: (by_phase[k]["plan"] or {}).get("action_mse") for k in PHASES}
+    if all(v is not None for v in phase_mse.values()):
+        reading.append(
+            "action error with its own plan by phase: "
+            + ", ".join(
+                f"{k} {v:.3g} ({by_phase[k]['plan']['samples']} frames)" for k, v in phase_mse.items()
+            )
+        )
     return {
         "action_mse_plan": mse["plan"],
+        "action_mse_plan_by_phase": phase_mse,
         "action_mse_ground_truth": mse["ground_truth"],
         "action_mse_noise": mse["noise"],
         "sensitivity_ratio": ratio,
