@@ -13,6 +13,7 @@ IMAGE_EGO = "observation.images.ego"
 STATE = "observation.state"
 TRAJECTORY_STATE = "observation.trajectory_state"
 ENVIRONMENT_STATE = "observation.environment_state"
+BODY_POSE_DIM = 7  # environment state per task body: position relative to the endpoint (3), quat xyzw (4)
 ACTION = "action"
 HAND_KEYPOINTS_3D = "observation.hand.keypoints_3d"
 

@@ -134,7 +134,7 @@ def reconstruct_corpus(
     if out.exists() and not append:
         raise CorpusError(f"{out} already exists; pass --append to add episodes to it, or another --out")
     sessions = [load_session(r) for r in session_roots]
-    fps, size, with_ego = dataset_layout(sessions, config)
+    layout = dataset_layout(sessions, config)
     parts = out.with_name(out.name + ".parts")
     settings = {
         "config": to_dict(config),
@@ -148,7 +148,7 @@ def reconstruct_corpus(
     summary: dict[str, Any] = {"dataset": str(out), "episodes": [], "skipped": [], "failed": [], "reused": 0}
     todo = []
     for s in sessions:
-        if (s.meta.ego_camera is not None) != with_ego:
+        if (s.meta.ego_camera is not None) != layout.with_ego:
             summary["skipped"].append({"session": str(s.root), "reason": "ego camera presence differs"})
         elif (parts / part_name(s.root)).is_file():
             summary["reused"] += 1
@@ -165,11 +165,11 @@ def reconstruct_corpus(
             + "; ".join(f"{f['session']}: {f['error'].splitlines()[0]}" for f in summary["failed"]),
             summary,
         )
-    _commit(sessions, parts, out, fps, size, with_ego, append, config, calib, report_dir, summary)
+    _commit(sessions, parts, out, layout, append, calib, report_dir, summary)
     return summary
 
 
-def _commit(sessions, parts, out, fps, size, with_ego, append, config, calib, report_dir, summary) -> None:
+def _commit(sessions, parts, out, layout, append, calib, report_dir, summary) -> None:
     """Write the parts in session order; a new dataset appears at ``out`` only once it is complete."""
     from traj2action.calib import load_calibration
 
@@ -178,7 +178,7 @@ def _commit(sessions, parts, out, fps, size, with_ego, append, config, calib, re
     if target != out and target.exists():
         shutil.rmtree(target)  # an earlier commit that was killed half way
     failed = {f["session"] for f in summary["failed"]}
-    writer = open_writer(target, fps, size, with_ego, append and out.exists())
+    writer = open_writer(target, layout, append and out.exists())
     try:
         for s in sessions:
             part = parts / part_name(s.root)
@@ -188,7 +188,8 @@ def _commit(sessions, parts, out, fps, size, with_ego, append, config, calib, re
             if result.arrays is None:
                 summary["skipped"].append(result.summary)
                 continue
-            summary["episodes"].append(write_session(writer, s, cameras, result, size, report_dir))
+            entry = write_session(writer, s, cameras, result, layout.image_size, report_dir)
+            summary["episodes"].append(entry)
     finally:
         writer.close()
     if target != out:

@@ -40,7 +40,20 @@ class ReconstructConfig:
     use_session_keypoints: bool = True  # keypoints_2d.npz in a session replaces the detector
 
 
-def hand_features(image_size: tuple[int, int], with_ego: bool) -> dict[str, Any]:
+@dataclass(frozen=True)
+class DatasetLayout:
+    """What the sessions of one dataset must share: the frame rate, the stored image size (H, W), whether
+    there is an ego view, and the environment state's size (simulated sessions' scene; 0 for real ones)."""
+
+    fps: float
+    image_size: tuple[int, int]
+    with_ego: bool
+    environment_state_dim: int = 0
+
+
+def hand_features(
+    image_size: tuple[int, int], with_ego: bool, environment_state_dim: int = 0
+) -> dict[str, Any]:
     """The human dataset schema written by reconstruction."""
     from traj2action.data import human_features
 
@@ -57,7 +70,21 @@ def hand_features(image_size: tuple[int, int], with_ego: bool) -> dict[str, Any]
         INTERPOLATED: feature("bool", 1),
     }
     cams = C.CAMERAS if with_ego else ("left",)
-    return human_features(image_size, cams, extra=extra)
+    return human_features(image_size, cams, extra=extra, environment_state_dim=environment_state_dim)
+
+
+def scene_dim(session: Session) -> int:
+    """The environment state's size a session gives its episode: 7 per body of its scene, else 0."""
+    scene = session.scene()
+    return 0 if scene is None else scene.shape[1] * C.BODY_POSE_DIM
+
+
+def environment_state(scene: np.ndarray, endpoint: np.ndarray) -> np.ndarray:
+    """(T, bodies * 7) the scene's world poses (T, bodies, 7) relative to the *reconstructed* endpoint (T, 3),
+    as the simulation records them: a policy sees the objects from where the trajectory says the hand is."""
+    rel = scene.copy()
+    rel[..., :3] -= endpoint[:, None]
+    return rel.reshape(len(rel), -1)
 
 
 def check_calibration(session: Session, cameras: Mapping[str, Camera]) -> list[Camera]:
@@ -172,6 +199,8 @@ def write_episode(writer, session: Session, arrays: EpisodeArrays, image_size: t
     meta = session.meta
     names = [meta.left_camera, *([meta.ego_camera] if meta.ego_camera else [])]
     last_ego = None
+    scene = session.scene()
+    env = None if scene is None else environment_state(scene, arrays.endpoint).astype(np.float32)
     for t, frames in enumerate(session.synced_frames(names)):
         row = {
             f"{C.IMAGE_PREFIX}left": _resize(frames[meta.left_camera], image_size),
@@ -184,6 +213,8 @@ def write_episode(writer, session: Session, arrays: EpisodeArrays, image_size: t
             VALID: np.array([arrays.valid[t]]),
             INTERPOLATED: np.array([arrays.interpolated[t]]),
         }
+        if env is not None:
+            row[C.ENVIRONMENT_STATE] = env[t]
         if meta.ego_camera:
             ego = frames[meta.ego_camera]
             # An ego frame missing from the sync repeats the previous one (black before the first).
@@ -283,28 +314,33 @@ def fit_session(
     return SessionFit(fit, kp, episode_arrays(fit, config.gap_fill), summary)
 
 
-def dataset_layout(
-    sessions: Sequence[Session], config: ReconstructConfig
-) -> tuple[float, tuple[int, int], bool]:
-    """(fps, stored image size (H, W), with an ego view) of the dataset the sessions make; sessions of
-    different frame rates cannot share one."""
+def dataset_layout(sessions: Sequence[Session], config: ReconstructConfig) -> DatasetLayout:
+    """The layout of the dataset the sessions make; sessions of different frame rates, or with scenes of
+    different sizes (or some with a scene and some without), cannot share one."""
     if not sessions:
         raise ValueError("no sessions to reconstruct")
     fps = {s.meta.fps for s in sessions}
     if len(fps) != 1:
         raise ValueError(f"sessions have different frame rates {sorted(fps)}; one dataset has one fps")
+    dims = {scene_dim(s) for s in sessions}
+    if len(dims) != 1:
+        raise ValueError(
+            f"sessions have scenes of different sizes {sorted(dims)} (0: no scene.npz); one dataset has one "
+            "environment state"
+        )
     first = sessions[0]
     size = config.image_size or next(first.cameras[first.meta.left_camera].frames()).shape[:2]
-    return fps.pop(), tuple(size), first.meta.ego_camera is not None
+    return DatasetLayout(fps.pop(), tuple(size), first.meta.ego_camera is not None, dims.pop())
 
 
-def open_writer(out: Path, fps: float, size: tuple[int, int], with_ego: bool, append: bool):
+def open_writer(out: Path, layout: DatasetLayout, append: bool):
     """The human dataset to write into: ``out`` extended (``append``) or created."""
     from traj2action.data import DatasetWriter
 
     if append and out.exists():
         return DatasetWriter.open(out)
-    return DatasetWriter.create(out, fps=fps, embodiment="human", features=hand_features(size, with_ego))
+    features = hand_features(layout.image_size, layout.with_ego, layout.environment_state_dim)
+    return DatasetWriter.create(out, fps=layout.fps, embodiment="human", features=features)
 
 
 def write_session(
@@ -340,13 +376,13 @@ def reconstruct(
     ``traj2action.hand.corpus`` runs the same per session as parallel, resumable jobs.
 
     A session where no frame could be fitted is skipped (listed with the reason); the others are kept."""
-    fps, size, with_ego = dataset_layout(sessions, config)
+    layout = dataset_layout(sessions, config)
     out = Path(out)
-    writer = open_writer(out, fps, size, with_ego, append)
+    writer = open_writer(out, layout, append)
     summary: dict[str, Any] = {"dataset": str(out), "episodes": [], "skipped": []}
     try:
         for session in sessions:
-            if (session.meta.ego_camera is not None) != with_ego:
+            if (session.meta.ego_camera is not None) != layout.with_ego:
                 summary["skipped"].append(
                     {"session": str(session.root), "reason": "ego camera presence differs"}
                 )
@@ -355,7 +391,8 @@ def reconstruct(
             if result.arrays is None:
                 summary["skipped"].append(result.summary)
                 continue
-            summary["episodes"].append(write_session(writer, session, cameras, result, size, report_dir))
+            entry = write_session(writer, session, cameras, result, layout.image_size, report_dir)
+            summary["episodes"].append(entry)
     finally:
         writer.close()
     return summary

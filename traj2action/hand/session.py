@@ -28,6 +28,7 @@ FRAMES_DIR = "frames"
 TIMESTAMPS_FILE = "timestamps.npy"
 KEYPOINTS_FILE = "keypoints_2d.npz"
 GROUND_TRUTH_FILE = "ground_truth.npz"
+SCENE_FILE = "scene.npz"  # simulated sessions: the objects' world poses, (N, bodies, 7) ``body_poses``
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
 NUM_KEYPOINTS = C.NUM_HAND_KEYPOINTS
 
@@ -247,6 +248,25 @@ class Session:
         with np.load(path) as data:
             return {k: np.asarray(data[k]) for k in data.files}
 
+    def scene(self) -> np.ndarray | None:
+        """Simulated sessions only: (N, bodies, 7) world-frame pose of every task body per reference frame
+        [position (3), quaternion xyzw (4)], in the task's body order; None for a real session."""
+        path = self.root / SCENE_FILE
+        if not path.exists():
+            return None
+        try:
+            with np.load(path) as data:
+                poses = np.asarray(data["body_poses"], dtype=np.float64)
+        except (ValueError, OSError, KeyError) as e:
+            raise SessionError(path, f"cannot read the scene's body_poses: {e}") from e
+        if poses.ndim != 3 or poses.shape[0] != self.num_frames or poses.shape[2] != 7:
+            raise SessionError(
+                path, f"body_poses: expected ({self.num_frames}, bodies, 7), got {poses.shape}"
+            )
+        if not np.isfinite(poses).all():
+            raise SessionError(path, "body_poses holds NaN or infinite values")
+        return poses
+
 
 def load_session(root: str | Path) -> Session:
     root = Path(root)
@@ -324,8 +344,9 @@ class SessionWriter:
         self,
         keypoints_2d: Mapping[str, np.ndarray] | None = None,
         ground_truth: Mapping[str, np.ndarray] | None = None,
+        scene: np.ndarray | None = None,
     ) -> Path:
-        """Flush the videos, then write timestamps, optional detections / ground truth and ``session.json``
+        """Flush the videos, then write timestamps, optional detections / ground truth / scene (``Session.scene``) and ``session.json``
         last (so a crashed recording is never mistaken for a complete session)."""
         for name, stream in self._streams.items():
             for packet in stream.encode():
@@ -340,5 +361,7 @@ class SessionWriter:
             np.savez_compressed(
                 self.root / GROUND_TRUTH_FILE, **{k: np.asarray(v) for k, v in ground_truth.items()}
             )
+        if scene is not None:
+            np.savez_compressed(self.root / SCENE_FILE, body_poses=np.asarray(scene, np.float64))
         (self.root / SESSION_FILE).write_text(json.dumps(self.meta.to_json(), indent=2) + "\n")
         return self.root

@@ -4,7 +4,9 @@ reconstruction pipeline can be run on them and scored against the simulator's tr
 The simulation stores every static camera's video, the 21 keypoints projected into each of them (MANO-21
 order, exact) and the cameras in ``meta/cameras.json``; this turns one episode into a session directory
 (docs/hand.md) with those projections as its ``keypoints_2d.npz`` (optionally with detector-like noise and
-dropped views) and the truth in ``ground_truth.npz``, and the cameras into a calibration file.
+dropped views), the truth in ``ground_truth.npz`` and the objects' world poses in ``scene.npz`` (what a
+state-based policy's prefix is made of, so reconstructed episodes can carry it too), and the cameras into
+a calibration file.
 """
 
 from __future__ import annotations
@@ -91,4 +93,8 @@ def sim_episode_to_session(
     for t in range(n):
         writer.add({c: videos[c][t] for c in names}, t / meta.fps)
     truth = {"endpoint": data[C.TRAJECTORY_STATE], "keypoints_3d": data[C.HAND_KEYPOINTS_3D]}
-    return writer.close(keypoints_2d=keypoints, ground_truth=truth)
+    scene = None
+    if C.ENVIRONMENT_STATE in data:  # endpoint-relative positions -> world poses
+        scene = data[C.ENVIRONMENT_STATE].astype(np.float64).reshape(n, -1, C.BODY_POSE_DIM)
+        scene[..., :3] += data[C.TRAJECTORY_STATE][:, None].astype(np.float64)
+    return writer.close(keypoints_2d=keypoints, ground_truth=truth, scene=scene)
