@@ -8,6 +8,7 @@ encode it, else ``libx264``; ``yuv420p``, a keyframe every 2 frames (LeRobot's s
 
 from __future__ import annotations
 
+import contextlib
 import fractions
 import functools
 import os
@@ -62,6 +63,27 @@ def video_info(height: int, width: int, fps: float, encoder: str) -> dict:
     }
 
 
+@contextlib.contextmanager
+def keep_scheduling():
+    """Keep the calling thread's CPU scheduling policy through an encoder's lifetime.
+
+    SVT-AV1 (``libsvtav1``), run as root (as in most containers), switches the thread that opens an encoder
+    to real-time ``SCHED_FIFO`` priority 99 (measured: ``os.sched_getscheduler(0)`` 0 -> 1). Everything that
+    process does afterwards, such as the training run that follows ``sim collect`` in ``demo`` or
+    ``experiment``, then pre-empts every other process on the machine. The policy it had is restored.
+    """
+    if not hasattr(os, "sched_getscheduler"):  # not Linux
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
+            os.sched_setscheduler(0, policy, param)
+
+
+@keep_scheduling()
 def encode_frames(path: Path, frames: np.ndarray, fps: float, encoder: str | None = None) -> None:
     """Write (N, H, W, 3) uint8 frames to a new mp4 (frame i at pts i / fps)."""
     import av
@@ -117,6 +139,7 @@ def can_append(path: Path, height: int, width: int) -> bool:
     )
 
 
+@keep_scheduling()
 def append_episode(
     path: Path, frames: np.ndarray, fps: float, keep_until_s: float | None
 ) -> tuple[float, float]:
