@@ -4,6 +4,7 @@ itself cannot be installed here: it needs torchvision), the v2.1 layout, and eve
 from __future__ import annotations
 
 import json
+import os
 import shutil
 
 import numpy as np
@@ -564,24 +565,18 @@ def test_dataset_and_checkpoint_files_honour_the_umask(tmp_path):
     ]
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="no POSIX scheduling interface")
 def test_encoding_leaves_the_scheduling_policy_as_it_was(tmp_path):
     """SVT-AV1, run as root, turns the encoding thread real-time (SCHED_FIFO 99); a training run after
     ``sim collect`` in the same process then starved every other process of the machine."""
-    import os
-
     from traj2action.data.video import append_episode, keep_scheduling
 
-    if not hasattr(os, "sched_getscheduler"):
-        pytest.skip("no POSIX scheduling interface on this platform")
     before = os.sched_getscheduler(0), os.sched_getparam(0)
     frames = np.zeros((4, 16, 16, 3), np.uint8)
     encode_frames(tmp_path / "a.mp4", frames, 30)
     append_episode(tmp_path / "b.mp4", frames, 30, 0.0)
     assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
-    try:
-        with keep_scheduling():
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))  # what the encoder does
-            assert os.sched_getscheduler(0) == os.SCHED_FIFO
-    except PermissionError:
-        pytest.skip("not allowed to set a real-time policy here (not root)")
+    with keep_scheduling():  # a policy change inside is undone; SCHED_BATCH needs no privilege
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+        assert os.sched_getscheduler(0) == os.SCHED_BATCH
     assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before

@@ -259,9 +259,10 @@ class Session:
                 poses = np.asarray(data["body_poses"], dtype=np.float64)
         except (ValueError, OSError, KeyError) as e:
             raise SessionError(path, f"cannot read the scene's body_poses: {e}") from e
-        if poses.ndim != 3 or poses.shape[0] != self.num_frames or poses.shape[2] != 7:
+        if poses.ndim != 3 or poses.shape[0] != self.num_frames or poses.shape[2] != C.BODY_POSE_DIM:
             raise SessionError(
-                path, f"body_poses: expected ({self.num_frames}, bodies, 7), got {poses.shape}"
+                path,
+                f"body_poses: expected ({self.num_frames}, bodies, {C.BODY_POSE_DIM}), got {poses.shape}",
             )
         if not np.isfinite(poses).all():
             raise SessionError(path, "body_poses holds NaN or infinite values")

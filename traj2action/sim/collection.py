@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from traj2action.constants import (
     ACTION,
+    BODY_POSE_DIM,
     CAMERAS,
     ENVIRONMENT_STATE,
     HAND_KEYPOINTS_3D,
@@ -191,7 +192,8 @@ def _reset_time(env: SimEnv, frames: list[dict]) -> float:
     """Modelled time to put the scene back: base + per displaced object."""
 
     def position(frame: dict, i: int) -> np.ndarray:  # environment-state positions are endpoint-relative
-        return frame[ENVIRONMENT_STATE][7 * i : 7 * i + 3] + frame[TRAJECTORY_STATE]
+        k = BODY_POSE_DIM * i
+        return frame[ENVIRONMENT_STATE][k : k + 3] + frame[TRAJECTORY_STATE]
 
     moved = sum(
         np.linalg.norm(position(frames[-1], i) - position(frames[0], i)) > 0.01
