@@ -48,6 +48,16 @@ def waypoint_progress(waypoints: Sequence[int]) -> list[float]:
     return [min(NUM_WAYPOINTS, max(0, int(w))) / NUM_WAYPOINTS for w in waypoints]
 
 
+def trial_scores(metric: str, values: Sequence[Any]) -> list[float]:
+    """Each trial's score in [0, 1] from its recorded value: success (``success_rate``) or the waypoints
+    reached (``task_progress``, as their fraction)."""
+    if metric == "task_progress":
+        return waypoint_progress(values)
+    if metric != "success_rate":
+        raise ValueError(f"unknown metric {metric!r}; known: success_rate, task_progress")
+    return [float(bool(v)) for v in values]
+
+
 # why a trial failed, in the order they are tested: knocked over; held at some step, then slipped,
 # dropped or not lifted far enough; moved without being held; left where it stood
 FAILURE_KINDS = ("toppled", "held", "pushed", "not_moved")

@@ -111,11 +111,9 @@ def seedless(row: dict[str, Any]) -> str:
 
 def trial_scores(row: dict[str, Any]) -> list[float]:
     """Each trial's score in [0, 1]: success, or the fraction of waypoints reached (task progress)."""
-    from traj2action.eval.metrics import waypoint_progress
+    from traj2action.eval.metrics import trial_scores as scores
 
-    if row["metric"] == "task_progress":
-        return waypoint_progress(row["per_trial"])
-    return [float(bool(v)) for v in row["per_trial"]]
+    return scores(row["metric"], row["per_trial"])
 
 
 def paired_difference(rows: list[dict[str, Any]], baseline: list[dict[str, Any]]) -> dict[str, Any] | None:
