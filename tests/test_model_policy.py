@@ -194,6 +194,25 @@ def test_naive_cotrain_labels_human_rows_with_trajectory_deltas():
     assert out["trajectory_loss"] == 0 and out["action_loss"] > 0
 
 
+def test_the_human_action_labels_study_trains_both_experts_on_human_rows():
+    """With ``human_action_labels`` a traj2action's human rows carry naive_cotrain's labels: the same action
+    target, a loss on both chunks, and action gradients from human rows alone; the rows stay whole."""
+    policy, cfg = _policy("traj2action", "human_action_labels=true")
+    naive, _ = _policy("naive_cotrain")
+    batch = synthetic_batch(cfg, 3, human_rows=3)
+    has_action = batch[C.HAS_ACTION]
+    got, got_ok = policy._action_target(batch, has_action, 3, torch.device("cpu"))
+    want, want_ok = naive._action_target(batch, has_action, 3, torch.device("cpu"))
+    assert torch.equal(got, want) and torch.equal(got_ok, want_ok) and got_ok.any()
+    assert ACTION_ROWS not in policy.prepare_training_batch(synthetic_batch(cfg, 2, human_rows=1))
+    out = _loss(policy, batch)
+    assert out["action_loss"] > 0 and out["trajectory_loss"] > 0
+    out["loss"].backward()
+    assert policy.action_head.in_proj.weight.grad.abs().sum() > 0
+    with pytest.raises(ConfigError, match="human_action_labels needs a variant that trains on human rows"):
+        _cfg("baseline", "human_action_labels=true").validate()
+
+
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_cached_sampling_equals_uncached_and_noise_makes_it_deterministic(variant):
     """The cached prefix is computed without any suffix, the uncached pass with it: their equality is the

@@ -106,6 +106,11 @@ class ModelConfig:
     # the plan runs ahead: at action time t it is at max((t - l) / (1 - l), time_offset), clean once the
     # actions reach t = l (a departure from the paper, for studying whether the actions follow the plan).
     trajectory_time_lead: float = 0.0
+    # Study, off by default: human rows also train the action expert, labelled as naive_cotrain labels them
+    # (their trajectory's position deltas). The paper (and the public code's intent) trains the action
+    # expert on robot rows alone; with this on, traj2action minus naive_cotrain measures what the plan adds
+    # on top of the human action labels, and naive_cotrain minus it what those labels add.
+    human_action_labels: bool = False
     trajectory_loss_weight: float = 1.0
     action_loss_weight: float = 1.0
     loss_on_padding: bool = True
@@ -119,6 +124,11 @@ class ModelConfig:
     def has_trajectory_expert(self) -> bool:
         """Plans a trajectory chunk (traj2action, shared_expert); its replies carry ``trajectory``."""
         return self.variant in ("traj2action", "shared_expert")
+
+    @property
+    def labels_human_actions(self) -> bool:
+        """Human rows carry action labels (their trajectory's position deltas) for the action expert."""
+        return self.variant == "naive_cotrain" or self.human_action_labels
 
     @property
     def learns_from_human_data(self) -> bool:
@@ -162,6 +172,10 @@ class ModelConfig:
             raise ConfigError("trajectory_dim exceeds max_trajectory_dim")
         if not 0.0 <= self.traj_to_action_mask_prob <= 1.0:
             raise ConfigError("traj_to_action_mask_prob must be in [0, 1]")
+        if self.human_action_labels and not self.learns_from_human_data:
+            raise ConfigError(
+                f"human_action_labels needs a variant that trains on human rows, not {self.variant!r}"
+            )
         if not 0.0 <= self.trajectory_time_lead < 1.0:
             raise ConfigError(f"trajectory_time_lead must be in [0, 1), got {self.trajectory_time_lead}")
         for name in ("trajectory_loss_weight", "action_loss_weight"):

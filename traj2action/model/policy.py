@@ -207,7 +207,7 @@ class Traj2ActionPolicy(nn.Module):
             raw = _vector(obs, C.TRAJECTORY_STATE, cfg.trajectory_dim, b, dev)
             traj_state = _pad(self._norm(C.TRAJECTORY_STATE, raw), cfg.max_trajectory_dim)
         state = self._norm(C.STATE, _vector(obs, C.STATE, cfg.state_dim, b, dev))
-        if cfg.variant == "naive_cotrain" and has_action is not None:
+        if cfg.labels_human_actions and has_action is not None:
             # Human rows have no robot state: their endpoint stands in for the EE position, the rest sits at
             # the robot mean (zero after normalisation).
             raw = _vector(obs, C.TRAJECTORY_STATE, cfg.trajectory_dim, b, dev)
@@ -292,7 +292,8 @@ class Traj2ActionPolicy(nn.Module):
         """One uncached pass over all blocks: predicted velocities (B, H, max_*_dim), float32.
 
         x_act, x_traj: normalised noisy chunks at flow time t (B,); drop_prefix: (B,) rows whose S and A
-        blocks lose P; has_action: (B,) robot rows (only ``naive_cotrain`` reads it, for human states).
+        blocks lose P; has_action: (B,) robot rows (read where human rows carry action labels, for their
+        states: ``ModelConfig.labels_human_actions``).
         """
         state, traj_state = self._states(obs, has_action)
         prefix, prefix_valid = self.embed_prefix(obs)
@@ -313,7 +314,8 @@ class Traj2ActionPolicy(nn.Module):
         loss (the split is data, the compiled graph sees fixed row counts); ``split_rows=False`` keeps every
         row whole (a compiled loss whose row counts vary would compile a graph for each)."""
         batch = self.with_tokens(batch)
-        if not (split_rows and self.cfg.has_trajectory_expert) or ACTION_ROWS in batch:
+        split = split_rows and self.cfg.has_trajectory_expert and not self.cfg.labels_human_actions
+        if not split or ACTION_ROWS in batch:
             return batch
         has_action = _get(batch, C.HAS_ACTION, self._device()).bool().reshape(_batch_size(batch))
         if has_action.all() or not has_action.any():
@@ -402,7 +404,7 @@ class Traj2ActionPolicy(nn.Module):
     def _action_target(self, batch: Mapping, has_action: Tensor, b: int, dev) -> tuple[Tensor, Tensor]:
         """Normalised, padded action chunk and its validity per (step, dim).
 
-        ``naive_cotrain`` labels human rows with their trajectory as position deltas (``T[k] - T[k-1]``,
+        ``naive_cotrain`` (and ``human_action_labels``) labels human rows with their trajectory as position deltas (``T[k] - T[k-1]``,
         ``T[-1]`` = the trajectory state) in the action's first three dims, normalised with the robot action
         stats; the other dims of human rows are ignored.
         """
@@ -412,7 +414,7 @@ class Traj2ActionPolicy(nn.Module):
         dim_ok = torch.zeros(b, h, cfg.max_action_dim, dtype=torch.bool, device=dev)
         dim_ok[..., : cfg.action_dim] = True
         act = self._norm(C.ACTION, act)
-        if cfg.variant == "naive_cotrain":
+        if cfg.labels_human_actions:
             traj = _chunk(batch, C.TRAJECTORY, h, cfg.trajectory_dim, b, dev)
             start = _vector(batch, C.TRAJECTORY_STATE, cfg.trajectory_dim, b, dev)
             delta = torch.diff(torch.cat([start[:, None], traj], 1), dim=1)  # (B, H, 3)
