@@ -404,9 +404,9 @@ class Traj2ActionPolicy(nn.Module):
     def _action_target(self, batch: Mapping, has_action: Tensor, b: int, dev) -> tuple[Tensor, Tensor]:
         """Normalised, padded action chunk and its validity per (step, dim).
 
-        ``naive_cotrain`` (and ``human_action_labels``) labels human rows with their trajectory as position deltas (``T[k] - T[k-1]``,
-        ``T[-1]`` = the trajectory state) in the action's first three dims, normalised with the robot action
-        stats; the other dims of human rows are ignored.
+        ``naive_cotrain`` (and the ``human_action_labels`` study) labels human rows with their trajectory as
+        position deltas (``T[k] - T[k-1]``, ``T[-1]`` = the trajectory state) in the action's first three
+        dims, normalised with the robot action stats; the other dims of human rows are ignored.
         """
         cfg, h = self.cfg, self.cfg.chunk
         act = _chunk(batch, C.ACTION, h, cfg.action_dim, b, dev)
