@@ -121,16 +121,19 @@ def paired_difference(rows: list[dict[str, Any]], baseline: list[dict[str, Any]]
     configuration k): each configuration's difference averaged over the seeds both have, and a Student-t
     interval over configurations. The interval holds the configurations' variance, not that of training
     seeds beyond those run; the per-seed differences show the latter."""
-    from traj2action.eval.metrics import t_interval
+    from traj2action.eval.compare import paired
 
     base = {r.get("seed"): trial_scores(r) for r in baseline}
     pairs = [(trial_scores(r), base[r.get("seed")]) for r in rows if r.get("seed") in base]
     if not pairs or len({len(a) for a, _ in pairs} | {len(b) for _, b in pairs}) != 1:
         return None
-    per_config = [sum(a[k] - b[k] for a, b in pairs) / len(pairs) for k in range(len(pairs[0][0]))]
+    # Each configuration's score averaged over the seeds, on both sides: their difference is the
+    # configuration's mean paired difference, which eval.compare.paired turns into the interval.
+    mean = lambda side: [sum(p[side][k] for p in pairs) / len(pairs) for k in range(len(pairs[0][0]))]  # noqa: E731
+    got = paired(mean(0), mean(1))
     return {
-        "diff": sum(per_config) / len(per_config),
-        "ci95": list(t_interval(per_config, lo=-1.0, hi=1.0)),
+        "diff": got["diff"],
+        "ci95": got["ci95"],
         "per_seed": [sum(a) / len(a) - sum(b) / len(b) for a, b in pairs],
     }
 
