@@ -245,3 +245,48 @@ def test_recovery_demonstrations_start_off_the_experts_path_after_the_nudge(tmp_
         collect("pwb", "human", 1, tmp_path / "h", push=push, progress=False)
     with pytest.raises(ValueError, match="push must be"):
         collect("pwb", "robot", 1, tmp_path / "n", push=-0.01, progress=False)
+
+
+def _arrival_offset(reach: str, seed: int) -> float:
+    """How far (m, horizontally) the hand still is from where it takes hold of the PWB bottle when it is
+    last 3 cm above that height: about zero for a vertical descent."""
+    env = make_env("pwb", embodiment="human", image_size=16, render=False)
+    env.reset(seed=seed)
+    expert = make_expert(env, np.random.default_rng(seed), reach)
+    path = []
+    while expert.grip < 0:
+        env.step(expert.act())
+        path.append(env.agent.state()[:3].copy())
+    path = np.array(path)
+    last_above = path[path[:, 2] > path[-1, 2] + 0.03][-1]
+    return float(np.linalg.norm(last_above[:2] - path[-1, :2]))
+
+
+def test_a_direct_human_reach_arrives_in_an_arc_and_a_hover_reach_from_above():
+    """The embodiment gap of motion (HUMAN_REACHES): a direct hand reaches for the bottle along a line
+    that still has centimetres to go sideways 3 cm above it, where a gripper (and the hover hand) descends
+    vertically; a direct demonstration still succeeds on every task."""
+    seeds = (1, 2, 4)
+    assert max(_arrival_offset("hover", s) for s in seeds) < 0.006
+    assert np.mean([_arrival_offset("direct", s) for s in seeds]) > 0.015
+    for task in TASKS:
+        env = make_env(task, embodiment="human", image_size=16, render=False)
+        env.reset(seed=1)
+        expert = make_expert(env, np.random.default_rng(1), "direct")
+        while True:
+            _, _, terminated, truncated, info = env.step(expert.act())
+            if terminated or truncated:
+                break
+        assert info["success"], (task, info)
+    with pytest.raises(ValueError, match="unknown human reach 'sideways'"):
+        make_expert(env, np.random.default_rng(0), "sideways")
+
+
+def test_collect_records_the_reach_and_refuses_it_for_the_robot(tmp_path):
+    collect("pwb", "human", 1, tmp_path / "h", seed=0, image_size=16, progress=False, reach="direct")
+    record = json.loads((tmp_path / "h" / "meta" / "sim_collection.json").read_text())
+    assert record["settings"]["reach"] == "direct"  # so --resume refuses to mix the two reaches
+    with pytest.raises(ValueError, match="human demonstrations only"):
+        collect("pwb", "robot", 1, tmp_path / "r", reach="direct", progress=False)
+    with pytest.raises(ValueError, match="reach must be one of"):
+        collect("pwb", "human", 1, tmp_path / "x", reach="sideways", progress=False)

@@ -33,6 +33,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="robot only: record recovery demonstrations, each from the end of a nudge of up to PUSH metres "
         "in a random motion phase (docs/simulation.md)",
     )
+    c.add_argument(
+        "--reach",
+        default="hover",
+        choices=("hover", "direct"),
+        help="human only: reach for each object from above it as a gripper must (hover), or in one arc as "
+        "people do (direct; docs/simulation.md)",
+    )
     c.add_argument("--overwrite", action="store_true", help="delete what --out holds and start again")
     c.add_argument(
         "--resume",
@@ -71,6 +78,7 @@ def _collect(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         resume=args.resume,
         push=args.push,
+        reach=args.reach,
     )
     print(json.dumps(summary))
     return 0

@@ -45,12 +45,14 @@ class DataSpec:
     image_size: int = 96
     tray: str | None = None  # PTT only: restrict the target tray (the zero-shot experiment)
     push: float = 0.0  # m: recovery demonstrations, each from the end of a nudge (traj2action.sim.collection)
+    reach: str = "hover"  # human only: how the hand reaches for an object (traj2action.sim.experts)
 
     @property
     def name(self) -> str:
         tray = f"_{self.tray}" if self.tray else ""
         push = f"_push{round(self.push * 1000)}mm" if self.push else ""
-        return f"{self.task}_{self.embodiment}{tray}{push}_{self.episodes}ep_s{self.seed}_{self.image_size}px"
+        reach = f"_{self.reach}" if self.reach != "hover" else ""
+        return f"{self.task}_{self.embodiment}{tray}{push}{reach}_{self.episodes}ep_s{self.seed}_{self.image_size}px"
 
 
 @frozen
@@ -98,6 +100,7 @@ def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Pa
         image_size=spec.image_size,
         tray=spec.tray,
         push=spec.push,
+        reach=spec.reach,
         progress=progress,
     )
     mark_collected(out, spec, time.monotonic() - t0)

@@ -37,7 +37,7 @@ from traj2action.errors import RunError
 from traj2action.files import read_json, write_json_atomic
 from traj2action.geometry import pose_delta
 from traj2action.sim.env import SimEnv
-from traj2action.sim.experts import make_expert
+from traj2action.sim.experts import HUMAN_REACHES, make_expert
 from traj2action.sim.scene import STATIC_CAMERAS
 
 HUMAN_EXTRA_CAMERAS = ("top", "side_left", "side_right")
@@ -125,12 +125,12 @@ class _Push:
 
 
 def _run_episode(
-    env: SimEnv, seed: int, tray: str | None, push: float = 0.0
+    env: SimEnv, seed: int, tray: str | None, push: float = 0.0, reach: str = "hover"
 ) -> tuple[list[dict], list[float], dict]:
     """One scripted attempt: (observations incl. the final one, gripper commands, final info). With
     ``push``, only what follows the nudge (module docstring); an attempt that ends first is a failure."""
     env.reset(seed=seed, options={"tray": tray} if tray else None)
-    expert = make_expert(env, np.random.default_rng(seed))
+    expert = make_expert(env, np.random.default_rng(seed), reach)
     nudge = _Push(expert, push, env.control_hz, np.random.default_rng([seed, 1])) if push > 0 else None
     obs = env.observe(render=True)
     frames, grips = [obs], []
@@ -217,6 +217,7 @@ def collect(
     progress: bool = True,
     resume: bool = False,
     push: float = 0.0,
+    reach: str = "hover",
 ) -> dict:
     """Write ``episodes`` successful scripted demonstrations; returns a summary (counts, timing).
 
@@ -224,7 +225,8 @@ def collect(
     (default 3x episodes) are tried; failures are discarded and counted. ``resume`` continues a killed or
     shorter collection of the same settings in ``out_dir`` where it stopped (``meta/sim_collection.json``
     records the settings and the seeds used), giving the dataset an uninterrupted run would have written.
-    ``push`` (m, robot only) records recovery demonstrations instead (module docstring).
+    ``push`` (m, robot only) records recovery demonstrations instead (module docstring). ``reach`` (human
+    only) is how the hand reaches for an object (``traj2action.sim.experts.HUMAN_REACHES``).
     """
     from traj2action.data import DatasetWriter
 
@@ -240,6 +242,13 @@ def collect(
     }
     if push:  # recorded only when set, so collections made before the option resume as they were
         settings["push"] = push
+    if reach != "hover":  # recorded only when set, as push
+        settings["reach"] = reach
+    if reach not in HUMAN_REACHES or (reach != "hover" and embodiment != "human"):
+        raise ValueError(
+            f"reach must be one of {sorted(HUMAN_REACHES)} and applies to human demonstrations only, got "
+            f"{reach!r} for {embodiment}"
+        )
     if push < 0 or (push and embodiment != "robot"):
         raise ValueError(
             f"push must be >= 0 and applies to robot demonstrations only, got {push} for {embodiment}"
@@ -282,7 +291,7 @@ def collect(
         for attempt in range(start, len(seeds)):
             if saved >= episodes:
                 break
-            frames, grips, info = _run_episode(env, int(seeds[attempt]), tray, push)
+            frames, grips, info = _run_episode(env, int(seeds[attempt]), tray, push, reach)
             if not info["success"]:
                 failures += 1
                 bar.set_postfix(failed=failures)

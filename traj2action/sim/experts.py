@@ -4,12 +4,14 @@ Both follow a task's pick-and-place plan (:class:`traj2action.sim.tasks.Pick`) a
 Cartesian goals and emit what a teleoperator emits: a bounded, low-pass-filtered velocity with
 Ornstein-Uhlenbeck operator noise, and a binary grasp button (+1 close, -1 open). The human profile moves
 about 3x faster, routes every transfer through a random via point, so its paths vary, and takes hold of
-each object where a hand grips it (``Pick.human_grasp``), not where a gripper must.
+each object where a hand grips it (``Pick.human_grasp``), not where a gripper must. The ``direct`` human
+reach (``HUMAN_REACHES``) also reaches for each object in one arc, as people do, where a gripper (and the
+``hover`` reach) must stop above it and descend: a hand's motion that is not the robot's.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -45,6 +47,7 @@ class ExpertProfile:
     grip_wait: float = 0.4  # time to wait after pressing the grasp button
     tolerance: float = 0.006  # m, goal reached
     free_grasp: bool = False  # take hold where a hand grips (Pick.human_grasp), not at the grasp point
+    direct_reach: bool = False  # reach for the grasp point in one arc (no hover, no vertical descent)
 
 
 ROBOT_PROFILE = ExpertProfile(max_speed=0.16, gain=3.5, smoothing=0.8, noise=0.015)
@@ -58,6 +61,9 @@ HUMAN_PROFILE = ExpertProfile(
     grip_wait=0.15,
     free_grasp=True,
 )
+# How a simulated human reaches for an object: "hover" as the robot does (above it, then down; the human
+# data of sim_version 7), "direct" in one arc through a raised via point.
+HUMAN_REACHES = {"hover": HUMAN_PROFILE, "direct": replace(HUMAN_PROFILE, direct_reach=True)}
 
 
 @dataclass
@@ -116,11 +122,12 @@ class ScriptedExpert:
         def above() -> np.ndarray:
             return release() + _up(p.clearance)
 
-        phases = [
-            _Goal("approach", -1.0, point=hover, via=True, pick=pick),
-            _Goal("move", -1.0, point=grasp),
-            _Goal("wait", 1.0, seconds=p.grip_wait),
-        ]
+        reach = (
+            [_Goal("approach", -1.0, point=grasp, via=True, pick=pick)]
+            if p.direct_reach
+            else [_Goal("approach", -1.0, point=hover, via=True, pick=pick), _Goal("move", -1.0, point=grasp)]
+        )
+        phases = [*reach, _Goal("wait", 1.0, seconds=p.grip_wait)]
         if pick.target is None:
             return [*phases, _Goal("move", 1.0, point=lift), _Goal("wait", 1.0, seconds=0.5)]
         return [
@@ -145,7 +152,8 @@ class ScriptedExpert:
         """The endpoint position that realises a goal (carry goals move the held object's origin)."""
         if goal.kind == "retreat":
             return self._anchor
-        if goal.kind == "approach":  # never lower than where the move started: clear what stands between
+        if goal.kind == "approach" and not self.p.direct_reach:
+            # Never lower than where the move started: clear what stands between, then descend.
             target = np.asarray(goal.point(), dtype=np.float64)
             target[2] = max(target[2], self._anchor[2] - RETREAT_HEIGHT)
             return target
@@ -206,8 +214,10 @@ class ScriptedExpert:
 
     def _velocity(self, err: np.ndarray) -> np.ndarray:
         p = self.p
-        # Per-axis limits, as on a SpaceMouse: a long vertical move does not starve lateral corrections.
-        want = np.clip(p.gain * err, -p.max_speed, p.max_speed)
+        if p.direct_reach:  # a hand moves along the line to its goal: one speed limit for all axes
+            want = p.gain * err * min(1.0, p.max_speed / max(p.gain * float(np.linalg.norm(err)), 1e-9))
+        else:  # per-axis limits, as on a SpaceMouse: a long vertical move does not starve lateral corrections
+            want = np.clip(p.gain * err, -p.max_speed, p.max_speed)
         self.noise = 0.9 * self.noise + np.sqrt(1 - 0.81) * self.rng.normal(0.0, p.noise, 3)
         fade = min(1.0, np.linalg.norm(err) / 0.05)
         self.velocity = p.smoothing * self.velocity + (1 - p.smoothing) * (want + fade * self.noise)
@@ -236,6 +246,8 @@ class ScriptedExpert:
         return w * self.dt
 
 
-def make_expert(env: SimEnv, rng: np.random.Generator) -> ScriptedExpert:
-    """The robot operator for a robot env, the human hand for a human env."""
-    return ScriptedExpert(env, ROBOT_PROFILE if env.embodiment == "robot" else HUMAN_PROFILE, rng)
+def make_expert(env: SimEnv, rng: np.random.Generator, reach: str = "hover") -> ScriptedExpert:
+    """The robot operator for a robot env, the human hand reaching as ``reach`` says for a human env."""
+    if reach not in HUMAN_REACHES:
+        raise ValueError(f"unknown human reach {reach!r}; known: {sorted(HUMAN_REACHES)}")
+    return ScriptedExpert(env, ROBOT_PROFILE if env.embodiment == "robot" else HUMAN_REACHES[reach], rng)
