@@ -52,6 +52,18 @@ def test_suite_definitions():
         suite_runs("ablation", "cpu")
 
 
+def test_a_scales_human_reach_reaches_its_human_data_only():
+    from traj2action.experiments import suites
+
+    scale = dataclasses.replace(SCALES["tiny"], human_reach="direct")
+    runs = suites.suite_main(scale)
+    assert {d.reach for s in runs for d in s.human} == {"direct"}
+    assert {d.reach for s in runs for d in s.robot} == {"hover"}
+    human = next(d for s in runs for d in s.human)
+    assert human.name.startswith(f"{human.task}_human_direct_")  # its own dataset folder
+    assert all("direct" not in d.name for s in suites.suite_main(SCALES["tiny"]) for d in s.human)
+
+
 def test_seeded_suites_train_every_run_once_per_seed():
     from traj2action.experiments.suites import SEEDED_SUITES, over_seeds
 

@@ -41,6 +41,9 @@ class SuiteScale(Scale):
     # Training seeds of the suites in SEEDED_SUITES: every run is trained once per seed on the same data
     # (seed 0 keeps the run's name, seed k adds "_sk"), and the tables pool each row over its seeds.
     seeds: tuple[int, ...] = (0,)
+    # How the simulated human reaches for an object (traj2action.sim.experts.HUMAN_REACHES): "hover" as a
+    # gripper must, or "direct", in one arc as people do (docs/simulation.md).
+    human_reach: str = "hover"
 
 
 SCALES = {
@@ -98,8 +101,10 @@ def for_task(scale: SuiteScale, task: str) -> SuiteScale:
 
 def _data(task: str, who: str, n: int, scale: SuiteScale, tray: str | None = None) -> DataSpec:
     # Human sets come from another seed than robot sets, so the two never replay one episode layout.
-    seed = 1 if who == "human" else 0
-    return DataSpec(task=task, embodiment=who, episodes=n, seed=seed, image_size=scale.image_size, tray=tray)
+    seed, reach = (1, scale.human_reach) if who == "human" else (0, "hover")
+    return DataSpec(
+        task=task, embodiment=who, episodes=n, seed=seed, image_size=scale.image_size, tray=tray, reach=reach
+    )
 
 
 def _run(scale: SuiteScale, name: str, label: str, variant: str, task: str, robot, human=(), **kw) -> RunSpec:
