@@ -282,6 +282,28 @@ def test_a_direct_human_reach_arrives_in_an_arc_and_a_hover_reach_from_above():
         make_expert(env, np.random.default_rng(0), "sideways")
 
 
+def test_a_gripper_that_reaches_as_the_direct_hand_does_fails_where_reaching_from_above_succeeds():
+    """The direct reach is a gap a robot cannot cross by copying it (docs/simulation.md: 14 of 20 PWB demos
+    against 20 of 20 over seeds 0-19)."""
+    from dataclasses import replace
+
+    from traj2action.sim.experts import ROBOT_PROFILE, ScriptedExpert
+
+    env = make_env("pwb", embodiment="robot", image_size=16, render=False)
+    wins = {}
+    for name, profile in (("hover", ROBOT_PROFILE), ("direct", replace(ROBOT_PROFILE, direct_reach=True))):
+        wins[name] = 0
+        for seed in range(6):
+            env.reset(seed=seed)
+            expert = ScriptedExpert(env, profile, np.random.default_rng(seed))
+            while True:
+                _, _, terminated, truncated, info = env.step(expert.act())
+                if terminated or truncated:
+                    break
+            wins[name] += bool(info["success"])
+    assert wins["hover"] == 6 and wins["direct"] <= 4, wins
+
+
 def test_collect_records_the_reach_and_refuses_it_for_the_robot(tmp_path):
     collect("pwb", "human", 1, tmp_path / "h", seed=0, image_size=16, progress=False, reach="direct")
     record = json.loads((tmp_path / "h" / "meta" / "sim_collection.json").read_text())
