@@ -12,13 +12,15 @@ from traj2action.constants import ACTION, HAND_KEYPOINTS_3D, STATE, TASKS, TRAJE
 from traj2action.geometry import apply_delta
 from traj2action.sim import collect, make_env
 from traj2action.sim.collection import CAMERAS_META, KEYPOINTS_2D_PREFIX, project
-from traj2action.sim.experts import make_expert
+from traj2action.sim.experts import ROBOT_PROFILE, ScriptedExpert, make_expert
 
 
-def _demo(task: str, embodiment: str, seed: int, options=None):
+def _demo(task: str, embodiment: str, seed: int, options=None, reach="hover", profile=None):
+    """One scripted episode: (final info, waypoints per step); ``profile`` overrides the embodiment's."""
     env = make_env(task, embodiment=embodiment, image_size=16, render=False)
     env.reset(seed=seed, options=options)
-    expert = make_expert(env, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed)
+    expert = make_expert(env, rng, reach) if profile is None else ScriptedExpert(env, profile, rng)
     history = []
     while True:
         _, _, terminated, truncated, info = env.step(expert.act())
@@ -270,16 +272,10 @@ def test_a_direct_human_reach_arrives_in_an_arc_and_a_hover_reach_from_above():
     assert max(_arrival_offset("hover", s) for s in seeds) < 0.006
     assert np.mean([_arrival_offset("direct", s) for s in seeds]) > 0.015
     for task in TASKS:
-        env = make_env(task, embodiment="human", image_size=16, render=False)
-        env.reset(seed=1)
-        expert = make_expert(env, np.random.default_rng(1), "direct")
-        while True:
-            _, _, terminated, truncated, info = env.step(expert.act())
-            if terminated or truncated:
-                break
+        info, _ = _demo(task, "human", 1, reach="direct")
         assert info["success"], (task, info)
     with pytest.raises(ValueError, match="unknown human reach 'sideways'"):
-        make_expert(env, np.random.default_rng(0), "sideways")
+        _demo("pwb", "human", 0, reach="sideways")
 
 
 def test_a_gripper_that_reaches_as_the_direct_hand_does_fails_where_reaching_from_above_succeeds():
@@ -287,20 +283,11 @@ def test_a_gripper_that_reaches_as_the_direct_hand_does_fails_where_reaching_fro
     against 20 of 20 over seeds 0-19)."""
     from dataclasses import replace
 
-    from traj2action.sim.experts import ROBOT_PROFILE, ScriptedExpert
-
-    env = make_env("pwb", embodiment="robot", image_size=16, render=False)
-    wins = {}
-    for name, profile in (("hover", ROBOT_PROFILE), ("direct", replace(ROBOT_PROFILE, direct_reach=True))):
-        wins[name] = 0
-        for seed in range(6):
-            env.reset(seed=seed)
-            expert = ScriptedExpert(env, profile, np.random.default_rng(seed))
-            while True:
-                _, _, terminated, truncated, info = env.step(expert.act())
-                if terminated or truncated:
-                    break
-            wins[name] += bool(info["success"])
+    profiles = {"hover": ROBOT_PROFILE, "direct": replace(ROBOT_PROFILE, direct_reach=True)}
+    wins = {
+        name: sum(_demo("pwb", "robot", seed, profile=profile)[0]["success"] for seed in range(6))
+        for name, profile in profiles.items()
+    }
     assert wins["hover"] == 6 and wins["direct"] <= 4, wins
 
 
