@@ -11,7 +11,9 @@ from traj2action.eval.compare import compare_reports, format_comparison, paired
 from traj2action.eval.evaluate import summary_of
 
 
-def _report(tmp_path, name, successes, task="pwb", split="eval", configs=None, waypoints=None, metric=None):
+def _report(
+    tmp_path, name, successes, task="pwb", split="eval", configs=None, waypoints=None, metric=None, plan=None
+):
     """A report.json as ``evaluate_checkpoint`` writes it (the fields a comparison reads)."""
     configs = list(range(len(successes))) if configs is None else configs
     rows = [
@@ -23,7 +25,7 @@ def _report(tmp_path, name, successes, task="pwb", split="eval", configs=None, w
         "checkpoint": f"runs/{name}",
         "task": task,
         "variant": name,
-        "config": {"split": split},
+        "config": {"split": split, **({"plan": plan} if plan else {})},
         "summary": summary_of(rows, metric),
         "trials": rows,
     }
@@ -58,6 +60,16 @@ def test_pairing_is_narrower_than_the_two_separate_intervals(tmp_path):
     assert p["diff"] == pytest.approx(0.2) and p["ci95"][0] > 0 and (p["better"], p["worse"]) == (10, 0)
     table = format_comparison(result)
     assert "+20.0 [" in table and "| 10 / 0 |" in table and "eval split, 50 configurations" in table
+
+
+def test_a_report_of_another_plan_says_so_in_its_row(tmp_path):
+    """``eval --plan oracle`` of the same checkpoint pairs with its own-plan report (same trials)."""
+    own = _report(tmp_path, "own", [1, 0, 0, 0])
+    oracle = _report(tmp_path, "oracle", [1, 1, 1, 0], plan="oracle")
+    result = compare_reports([own, oracle])
+    assert [r["plan"] for r in result["rows"]] == ["own", "oracle"]
+    table = format_comparison(result)
+    assert "| oracle, oracle plan | 75.0 [" in table and "| own | 25.0 [" in table
 
 
 def test_task_progress_is_paired_over_the_fraction_of_waypoints(tmp_path):

@@ -45,6 +45,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=0.0,
         help="simulated inference time: the simulation advances while the policy thinks",
     )
+    p.add_argument(
+        "--plan",
+        choices=("own", "noise", "oracle"),
+        default="own",
+        help="what the action expert acts on: its own plan, pure-noise trajectory tokens, or the robot "
+        "operator's path from the scene as it is (pwb, ptt; tells a wrong plan from an ignored one)",
+    )
     p.add_argument("--max-steps", type=int, help="actions per trial (default: the task's time limit)")
     p.add_argument("--videos", type=int, default=3, help="trials recorded as mp4")
     p.add_argument("--seed", type=int, default=0)
@@ -66,6 +73,7 @@ def _run(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         seed=args.seed,
         videos=args.videos,
+        plan=args.plan,
     )
     out = args.out or Path(args.checkpoint) / f"eval_{args.task}"
     report = evaluate_checkpoint(args.checkpoint, args.task, out, cfg, progress=not args.no_progress)

@@ -95,6 +95,7 @@ def compare_reports(paths: Sequence[str | Path]) -> dict[str, Any]:
             "report": r["path"],
             "checkpoint": r.get("checkpoint"),
             "variant": r.get("variant"),
+            "plan": (r.get("config") or {}).get("plan", "own"),  # what the action expert acted on
             "score": s["score"],
             "score_ci95": s["score_ci95"],
             "failures": s.get("failures"),
@@ -125,7 +126,8 @@ def format_comparison(result: Mapping[str, Any]) -> str:
     ]
     for r in result["rows"]:
         lo, hi = r["score_ci95"]
-        cells = [r["report"], str(r["variant"]), f"{pct(r['score'])} [{pct(lo)}, {pct(hi)}]"]
+        variant = str(r["variant"]) + ("" if r.get("plan", "own") == "own" else f", {r['plan']} plan")
+        cells = [r["report"], variant, f"{pct(r['score'])} [{pct(lo)}, {pct(hi)}]"]
         p = r.get("paired")
         if p is None:
             cells += ["-", "-", "-"]

@@ -39,7 +39,8 @@ sampling; every other figure is null, and ``null_reasons`` (keyed by the figure'
 
 ``closed_loop`` (optional, :func:`closed_loop`): success in the simulation with the policy's own plan
 (``plan``) and with pure-noise trajectory tokens (``noise``), through the evaluation's control loop and
-``ModelPolicy`` (:class:`NoisePlanPolicy` is the wrapper). Ground-truth plans do not exist in closed loop.
+``ModelPolicy`` (:class:`traj2action.eval.plans.NoisePlanPolicy` is the wrapper). For the robot operator's
+own plan in closed loop, see ``traj2action eval --plan oracle`` (:mod:`traj2action.eval.plans`).
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ from torch.utils.data import default_collate
 
 from traj2action import constants as C
 from traj2action.config import frozen
+from traj2action.eval.plans import NO_EXPERT, NoisePlanPolicy
 
 REPORT = "diagnose.json"
 PLOT = "diagnose.png"
@@ -68,7 +70,6 @@ PHASES = ("approach", "grasp", "hold")
 # summary.follows_plan: a trajectory swap moves the action velocity by at least this fraction of what an
 # observation swap does (at t = 0.5, prefix kept). A reading aid, not a law: look at the figures.
 FOLLOWS_PLAN_RATIO = 0.25
-NO_EXPERT = "variant {variant!r} has no trajectory expert, so there are no trajectory tokens or plans"
 
 UNITS = {
     "action_mse": "normalised action units squared, mean over the 7 action dims and all H steps",
@@ -261,36 +262,6 @@ def sample_with_trajectory(
     if mode == "plan" and x_traj is not None:
         out["trajectory"] = policy._unnorm(C.TRAJECTORY, x_traj[..., : cfg.trajectory_dim])
     return out
-
-
-class NoisePlanPolicy:
-    """A policy whose action expert sees pure-noise trajectory tokens at every step (teacher-forcing mode
-    ``noise``) behind the ``sample`` / ``cfg`` / ``eval`` face ``ModelPolicy`` uses, for closed-loop runs."""
-
-    def __init__(self, policy):
-        if not policy.cfg.has_trajectory_expert:
-            raise ValueError(NO_EXPERT.format(variant=policy.cfg.variant))
-        self.policy, self.cfg = policy, policy.cfg
-
-    def eval(self):
-        self.policy.eval()
-        return self
-
-    @torch.no_grad()
-    def sample(self, observation, noise=None, num_steps=None, autocast_dtype=None, **_):
-        cfg, dev = self.cfg, _device(self.policy)
-        b = len(torch.as_tensor(observation[C.STATE]))
-        if noise is None:  # the draw order of policy.sample: action, then trajectory
-            noise = {
-                "action": torch.randn(b, cfg.chunk, cfg.max_action_dim, device=dev),
-                "trajectory": torch.randn(b, cfg.chunk, cfg.max_trajectory_dim, device=dev),
-            }
-        ctx = torch.autocast(dev.type, dtype=autocast_dtype) if autocast_dtype else contextlib.nullcontext()
-        with ctx:
-            out = sample_with_trajectory(
-                self.policy, observation, noise["action"], noise["trajectory"], "noise", num_steps=num_steps
-            )
-        return out
 
 
 # ----- per-sample figures -------------------------------------------------------------------------------

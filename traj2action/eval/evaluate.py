@@ -51,6 +51,10 @@ class EvalConfig:
     # CPU threads for the policy while evaluating (0: leave torch's setting). One observation at a time
     # means small matrices, where a second thread mostly waits; on a shared machine it is ~10x slower.
     torch_threads: int = 1
+    # Which plan the action expert acts on (traj2action.eval.plans): "own" (the policy as trained), "noise"
+    # (pure-noise trajectory tokens) or "oracle" (the robot operator's path from the scene as it is; one-pick
+    # simulated tasks). Only variants with a trajectory expert take "noise" or "oracle".
+    plan: str = "own"
 
 
 def trial_indices(cfg: EvalConfig) -> list[int]:
@@ -230,6 +234,7 @@ def evaluate_checkpoint(
     check_trained_for(task, summary_in.get("tasks"), str(path))
     policy = load_policy(path)
     mcfg = policy.cfg
+    check_plan(cfg.plan, mcfg, task)
     if (
         cfg.control_hz is None
     ):  # chunks execute at the rate they were trained at (docs/data.md, the one clock)
@@ -237,18 +242,22 @@ def evaluate_checkpoint(
     if cfg.max_steps is None:
         cfg = dataclasses.replace(cfg, max_steps=round(sim_task.max_seconds * cfg.control_hz))
     robot = (make_robot or make_sim_robot)(task, mcfg.vision.image_size, cfg.control_hz)
-    fn = ModelPolicy(policy, InferenceConfig())
     metric = task_metric(task)
     t0 = time.monotonic()
     threads = torch.get_num_threads()
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
     robot.connect()
+    planner = None
     try:
+        acting, planner = plan_policy(policy, cfg.plan, robot, task)
+        fn = ModelPolicy(acting, InferenceConfig())
         rows, records, videos = run_trials(
             robot, fn, task, metric, cfg, progress=progress, policy_images=mcfg.use_images
         )
     finally:
+        if planner is not None:
+            planner.close()
         robot.disconnect()
         torch.set_num_threads(threads)
     out = Path(out_dir)
@@ -265,6 +274,42 @@ def evaluate_checkpoint(
     report.update(videos=video_paths, plot="trajectories.png")
     write_json(out / REPORT, report)
     return report
+
+
+def check_plan(plan: str, mcfg: Any, task: str) -> None:
+    """A plan the checkpoint and task can take (``EvalConfig.plan``), checked before anything runs."""
+    from traj2action.eval.plans import NO_EXPERT, PLANS
+    from traj2action.sim import get_task
+
+    if plan not in PLANS:
+        raise ValueError(f"unknown plan {plan!r}; plans: {', '.join(PLANS)}")
+    if plan != "own" and not mcfg.has_trajectory_expert:
+        raise ValueError(f"--plan {plan}: " + NO_EXPERT.format(variant=mcfg.variant))
+    if plan == "oracle":
+        sim_task = get_task(task)
+        if len(sim_task.plan(sim_task.eval_configs("eval")[0])) != 1:
+            raise ValueError(
+                f"--plan oracle resumes the operator in one-pick tasks (pwb, ptt); {task} is not one"
+            )
+
+
+def plan_policy(policy, plan: str, robot: Robot, task: str):
+    """(what ``ModelPolicy`` samples from, the oracle planner to close or None) for ``EvalConfig.plan``."""
+    from traj2action.eval.plans import NoisePlanPolicy, OraclePlanPolicy
+
+    if plan == "own":
+        return policy, None
+    if plan == "noise":
+        return NoisePlanPolicy(policy), None
+    from traj2action.sim.oracle import OraclePlanner
+
+    env = getattr(robot, "env", None)
+    if env is None:
+        raise ValueError(
+            "--plan oracle needs the simulated robot (its env is the scene the operator plans in)"
+        )
+    planner = OraclePlanner(task, policy.cfg.chunk, policy.cfg.control_hz)
+    return OraclePlanPolicy(policy, lambda: planner.plan(env)), planner
 
 
 def build_report(

@@ -145,6 +145,30 @@ class SimEnv(gym.Env):
             return self.agent.closed and self._finger_contacts.get(name, 0) == 2
         return self._held_name() == name
 
+    def copy_state(self, other: SimEnv) -> None:
+        """Put this env where ``other``'s episode is now: its physics (``mjSTATE_INTEGRATION``), gripper,
+        configuration and progress, with a fresh step count, so that a scripted operator can be rolled out
+        from there (:mod:`traj2action.sim.oracle`) without touching ``other``. Robot envs of one task."""
+        if (other.task.name, other.embodiment) != (
+            self.task.name,
+            self.embodiment,
+        ) or self.embodiment != "robot":
+            raise ValueError(
+                f"copy_state copies a robot env of the same task: {other.task.name}/{other.embodiment} into "
+                f"{self.task.name}/{self.embodiment}"
+            )
+        if other.config is None:
+            raise RuntimeError("call reset() on the env to copy before copy_state()")
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(other.model, spec))
+        mujoco.mj_getState(other.model, other.data, state, spec)
+        mujoco.mj_setState(self.model, self.data, state, spec)
+        mujoco.mj_forward(self.model, self.data)
+        self.agent.closed = other.agent.closed
+        self.config, self.steps, self.waypoints_reached = other.config, 0, other.waypoints_reached
+        self._contacts, self._finger_contacts = set(other._contacts), dict(other._finger_contacts)
+        self._trace_start, self._trace = other._trace_start.copy(), dict(other._trace)
+
     # -- gym API -------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode on ``options["config_index"]`` (0..49, of ``options["split"]``: "eval" or the

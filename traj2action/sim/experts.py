@@ -23,6 +23,7 @@ from traj2action.sim.tasks import Pick
 
 RETREAT_HEIGHT = 0.08  # m, straight up after releasing an object
 YAW_TOLERANCE = 0.1  # rad: a move is done only once the hand is turned as wanted
+OVER_GRASP = 0.01  # m: an endpoint this close (horizontally) to the grasp point is over it (resume)
 
 
 LIFT_HEIGHT = 0.18  # m, how high a pick-only task (PWB) lifts its object above the grasp point
@@ -139,6 +140,24 @@ class ScriptedExpert:
             _Goal("retreat", -1.0),
         ]
 
+    def resume(self, holding: bool) -> None:
+        """Start where the scene shows the operator to be, in a one-pick plan: past the grasp when the
+        gripper holds the object (``holding``, as the env measured it at its last step), at the descent when
+        the endpoint is already over the grasp point and below the hover height, else at the approach."""
+        if self.k or self.timer:
+            raise RuntimeError("resume() sets the first phase of a fresh expert")
+        picks = [g.pick for g in self.goals if g.pick is not None]
+        if len(picks) != 1:
+            raise ValueError(f"resume() needs a one-pick plan; {self.env.task.name}'s has {len(picks)} picks")
+        if holding:
+            self.k = next(i for i, g in enumerate(self.goals) if g.kind == "wait" and g.grip > 0) + 1
+        elif not self.p.direct_reach:
+            hover, grasp = self.goals[0].point(), self.goals[1].point()
+            pos = self._endpoint()
+            over = np.linalg.norm(pos[:2] - grasp[:2]) < OVER_GRASP
+            self.k = int(over and pos[2] < hover[2] + self.p.tolerance)
+        self.target_quat = self._pick_quat(picks[0])  # what the skipped approach would have turned to
+
     def _hand_hold(self, pick: Pick) -> np.ndarray:
         """(3,) this demonstration's offset of the pinch point from the grasp point (``Pick.human_grasp``)."""
         (r_lo, r_hi), (z_lo, z_hi) = pick.human_grasp
@@ -169,8 +188,7 @@ class ScriptedExpert:
         self.via_point = None
         self._anchor = self._endpoint() + _up(RETREAT_HEIGHT)
         if goal.pick is not None:
-            yaw = self._clear_yaw(goal.pick) if goal.pick.free_yaw else 0.0
-            self.target_quat = quat_multiply(axis_angle_to_quat(_up(yaw)), self.nominal_quat)
+            self.target_quat = self._pick_quat(goal.pick)
         if goal.via and self.p.via_offset > 0:
             start, end = self._endpoint(), self._endpoint_goal(goal)
             d = end - start
@@ -180,6 +198,10 @@ class ScriptedExpert:
             self.via_point = (
                 0.5 * (start + end) + lateral * self.rng.uniform(-off, off) + [0, 0, self.rng.uniform(0, off)]
             )
+
+    def _pick_quat(self, pick: Pick) -> np.ndarray:
+        yaw = self._clear_yaw(pick) if pick.free_yaw else 0.0
+        return quat_multiply(axis_angle_to_quat(_up(yaw)), self.nominal_quat)
 
     def act(self) -> np.ndarray:
         """The (7,) action for this control step."""

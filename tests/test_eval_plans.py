@@ -1,0 +1,111 @@
+"""``traj2action eval --plan own|noise|oracle``: what the action expert acts on in closed loop."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from traj2action import constants as C
+from traj2action.cli.main import main
+from traj2action.config import override
+from traj2action.eval.evaluate import EvalConfig, evaluate_checkpoint
+from traj2action.eval.plans import NoisePlanPolicy, OraclePlanPolicy
+from traj2action.model import MODEL_PRESETS, build_policy, save_pretrained, unit_stats
+from traj2action.model.policy import Traj2ActionPolicy
+from traj2action.sim import make_env
+from traj2action.train.checkpoint import save_checkpoint
+
+ENV_DIM = make_env("pwb", render=False).environment_state_dim
+
+
+def _policy(variant="traj2action"):
+    cfg = override(MODEL_PRESETS["tiny"], [f"environment_state_dim={ENV_DIM}", "use_images=false"])
+    cfg = override(cfg, [f"variant={variant}"])
+    torch.manual_seed(0)
+    return build_policy(cfg, unit_stats(cfg)).eval()
+
+
+def _observation(policy, b=1):
+    g = torch.Generator().manual_seed(1)
+    return {
+        C.STATE: torch.randn(b, policy.cfg.state_dim, generator=g),
+        C.TRAJECTORY_STATE: torch.randn(b, 3, generator=g),
+        C.ENVIRONMENT_STATE: torch.randn(b, ENV_DIM, generator=g),
+        C.TASK: ["pick up the water bottle"] * b,
+    }
+
+
+def _noise(policy):
+    g = torch.Generator().manual_seed(2)
+    cfg = policy.cfg
+    return {
+        "action": torch.randn(1, cfg.chunk, cfg.max_action_dim, generator=g),
+        "trajectory": torch.randn(1, cfg.chunk, cfg.max_trajectory_dim, generator=g),
+    }
+
+
+class ReadsPlan(Traj2ActionPolicy):
+    """The tiny policy whose action velocity is its trajectory tokens' first dim (an untrained one's
+    velocity is ~0 and reads nothing), so the actions show what plan reached the action expert."""
+
+    def velocity(self, obs, x_act, x_traj, t, drop_prefix=None, has_action=None):
+        return x_traj[..., :1].expand_as(x_act), torch.zeros_like(x_traj)
+
+
+def test_the_action_expert_acts_on_the_oracle_plan_it_is_given():
+    untrained = _policy()
+    policy = ReadsPlan(untrained.cfg, untrained.stats).eval()
+    h = policy.cfg.chunk
+    line = np.linspace([0.4, 0.0, 0.3], [0.5, 0.1, 0.1], h).astype(np.float32)
+    plans = iter([line, line, line[::-1].copy()])
+    oracle = OraclePlanPolicy(policy, lambda: next(plans))
+    obs, noise = _observation(policy), _noise(policy)
+    first, again, other = (oracle.sample(obs, noise) for _ in range(3))
+    np.testing.assert_allclose(first["trajectory"][0].numpy(), line)  # the reply shows the plan acted on
+    torch.testing.assert_close(first["action"], again["action"])
+    assert (first["action"] - other["action"]).abs().max() > 1e-4  # another plan, other actions
+    noise_only = NoisePlanPolicy(policy).sample(obs, noise)
+    assert "trajectory" not in noise_only and noise_only["action"].shape == first["action"].shape
+
+
+def test_oracle_plans_refuse_batches_bad_plans_and_the_baseline():
+    policy = _policy()
+    h = policy.cfg.chunk
+    with pytest.raises(ValueError, match="one observation at a time"):
+        OraclePlanPolicy(policy, lambda: np.zeros((h, 3))).sample(_observation(policy, 2))
+    bad = np.zeros((h, 3))
+    bad[3, 1] = np.nan
+    for plan in (np.zeros((h - 1, 3)), bad):
+        with pytest.raises(ValueError, match="oracle plan must be finite"):
+            OraclePlanPolicy(policy, lambda p=plan: p).sample(_observation(policy))
+    with pytest.raises(ValueError, match="no trajectory expert"):
+        OraclePlanPolicy(_policy("baseline"), lambda: bad)
+
+
+def _run(tmp_path, variant):
+    """A run folder with one complete checkpoint of an untrained tiny ``variant``."""
+    policy, run = _policy(variant), tmp_path / variant
+    save_checkpoint(run, 1, lambda d: save_pretrained(policy, d), {"step": 1}, {"name": variant})
+    return run
+
+
+def test_eval_with_the_oracle_plan_records_it_and_refuses_what_it_cannot_do(tmp_path, capsys):
+    ckpt = _run(tmp_path, "traj2action")
+    cfg = EvalConfig(trials=1, max_steps=12, videos=0, plan="oracle")
+    report = evaluate_checkpoint(ckpt, "pwb", tmp_path / "oracle", cfg, progress=False)
+    saved = json.loads((tmp_path / "oracle" / "report.json").read_text())
+    assert saved["config"]["plan"] == "oracle" and report["summary"]["trials"] == 1
+    with pytest.raises(ValueError, match="one-pick tasks"):
+        evaluate_checkpoint(ckpt, "srp", tmp_path / "srp", cfg, progress=False)
+    base = _run(tmp_path, "baseline")
+    with pytest.raises(ValueError, match="--plan noise: variant 'baseline' has no trajectory expert"):
+        evaluate_checkpoint(base, "pwb", tmp_path / "b", EvalConfig(trials=1, plan="noise"), progress=False)
+    with pytest.raises(ValueError, match="unknown plan 'mine'"):
+        evaluate_checkpoint(ckpt, "pwb", tmp_path / "m", EvalConfig(trials=1, plan="mine"), progress=False)
+    assert not (tmp_path / "srp").exists() and not (tmp_path / "b").exists()
+    with pytest.raises(SystemExit):
+        main(["eval", "--checkpoint", str(ckpt), "--task", "pwb", "--plan", "mine"])
+    assert "invalid choice: 'mine'" in capsys.readouterr().err
