@@ -67,6 +67,9 @@ def test_the_action_expert_acts_on_the_oracle_plan_it_is_given():
     np.testing.assert_allclose(first["trajectory"][0].numpy(), line)  # the reply shows the plan acted on
     torch.testing.assert_close(first["action"], again["action"])
     assert (first["action"] - other["action"]).abs().max() > 1e-4  # another plan, other actions
+    follows = ReadsPlan(override(untrained.cfg, ["plan_positions=true"]), untrained.stats).eval()
+    walked = OraclePlanPolicy(follows, lambda: line).sample(obs, noise)["action"][0, :, :3].cumsum(0)
+    np.testing.assert_allclose((obs[C.TRAJECTORY_STATE] + walked).numpy(), line, atol=1e-5)  # executed
     noise_only = NoisePlanPolicy(policy).sample(obs, noise)
     assert "trajectory" not in noise_only and noise_only["action"].shape == first["action"].shape
 
@@ -98,6 +101,14 @@ def test_eval_with_the_oracle_plan_records_it_and_refuses_what_it_cannot_do(tmp_
     report = evaluate_checkpoint(ckpt, "pwb", tmp_path / "oracle", cfg, progress=False)
     saved = json.loads((tmp_path / "oracle" / "report.json").read_text())
     assert saved["config"]["plan"] == "oracle" and report["summary"]["trials"] == 1
+    assert saved["config"]["plan_positions"] is None  # the checkpoint's own setting
+    args = ["eval", "--checkpoint", str(ckpt), "--task", "pwb", "--trials", "1", "--max-steps", "4"]
+    assert (
+        main([*args, "--plan-positions", "--videos", "0", "--out", str(tmp_path / "pp"), "--no-progress"])
+        == 0
+    )
+    assert json.loads((tmp_path / "pp" / "report.json").read_text())["config"]["plan_positions"] is True
+    capsys.readouterr()
     with pytest.raises(ValueError, match="one-pick tasks"):
         evaluate_checkpoint(ckpt, "srp", tmp_path / "srp", cfg, progress=False)
     base = _run(tmp_path, "baseline")

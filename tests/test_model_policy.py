@@ -238,6 +238,23 @@ def test_cached_sampling_equals_uncached_and_noise_makes_it_deterministic(varian
     assert not torch.allclose(d["action"], a["action"])
 
 
+def test_plan_positions_execute_the_sampled_plan_and_keep_rotation_and_gripper():
+    """With ``plan_positions`` the chunk's summed position deltas walk the plan point by point from the
+    current endpoint; rotation and gripper are the action expert's, and the plan itself is unchanged."""
+    policy, cfg = _policy("traj2action")
+    follows, _ = _policy("traj2action", "plan_positions=true")
+    obs = synthetic_batch(cfg, 2)
+    a = policy.eval().sample(obs, noise=_noise(cfg, 2))
+    b = follows.eval().sample(obs, noise=_noise(cfg, 2))
+    torch.testing.assert_close(b["trajectory"], a["trajectory"])
+    torch.testing.assert_close(b["action"][..., 3:], a["action"][..., 3:])
+    walked = obs[C.TRAJECTORY_STATE][:, None] + torch.cumsum(b["action"][..., :3], dim=1)
+    torch.testing.assert_close(walked, b["trajectory"], atol=1e-5, rtol=0)
+    assert not torch.allclose(a["action"][..., :3], b["action"][..., :3])
+    with pytest.raises(ConfigError, match="plan_positions needs a trajectory expert"):
+        _cfg("baseline", "plan_positions=true").validate()
+
+
 def test_stacked_expert_weights_are_reused_until_a_weight_changes():
     policy, cfg = _policy("traj2action")
     policy.eval()

@@ -52,6 +52,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="what the action expert acts on: its own plan, pure-noise trajectory tokens, or the robot "
         "operator's path from the scene as it is (pwb, ptt; tells a wrong plan from an ignored one)",
     )
+    p.add_argument(
+        "--plan-positions",
+        action="store_true",
+        default=None,
+        help="execute the plan's positions: the action chunk's position deltas are the plan's steps, the "
+        "action expert gives rotation and gripper (model.plan_positions; default: the checkpoint's)",
+    )
     p.add_argument("--max-steps", type=int, help="actions per trial (default: the task's time limit)")
     p.add_argument("--videos", type=int, default=3, help="trials recorded as mp4")
     p.add_argument("--seed", type=int, default=0)
@@ -74,6 +81,7 @@ def _run(args: argparse.Namespace) -> int:
         seed=args.seed,
         videos=args.videos,
         plan=args.plan,
+        plan_positions=args.plan_positions,
     )
     out = args.out or Path(args.checkpoint) / f"eval_{args.task}"
     report = evaluate_checkpoint(args.checkpoint, args.task, out, cfg, progress=not args.no_progress)

@@ -230,6 +230,8 @@ def sample_with_trajectory(
     ``plan``: denoised together with the actions (what ``policy.sample`` does, without its prefix cache);
     ``ground_truth``: ``t * noise + (1 - t) * trajectory`` at every step (``trajectory`` normalised and
     padded, as :func:`normalised_targets` returns it); ``noise``: ``noise_trajectory`` at every step.
+    With ``model.plan_positions`` the actions' position deltas are the plan's steps (``plan``, ``ground_truth``;
+    ``noise`` has no plan and keeps the sampled ones).
     ``drop_prefix``: the action expert does not see the prefix (images, environment state, language).
     Returns unnormalised ``action`` (B, H, action_dim), and ``trajectory`` for ``plan``.
     """
@@ -259,8 +261,13 @@ def sample_with_trajectory(
         if mode == "plan" and x_traj is not None:
             x_traj = x_traj + policy._trajectory_step(t, dt) * v_traj.float()
     out = {"action": policy._unnorm(C.ACTION, x_act[..., : cfg.action_dim])}
-    if mode == "plan" and x_traj is not None:
-        out["trajectory"] = policy._unnorm(C.TRAJECTORY, x_traj[..., : cfg.trajectory_dim])
+    if mode != "noise" and x_traj is not None:  # the plan the actions were given (plan_positions executes it)
+        plan = policy._unnorm(
+            C.TRAJECTORY, (x_traj if mode == "plan" else trajectory)[..., : cfg.trajectory_dim]
+        )
+        out["action"] = policy.executed_action(observation, out["action"], plan)
+        if mode == "plan":
+            out["trajectory"] = plan
     return out
 
 

@@ -55,6 +55,8 @@ class EvalConfig:
     # (pure-noise trajectory tokens) or "oracle" (the robot operator's path from the scene as it is; one-pick
     # simulated tasks). Only variants with a trajectory expert take "noise" or "oracle".
     plan: str = "own"
+    # Execute the plan's positions (model.plan_positions) or not; None: as the checkpoint says.
+    plan_positions: bool | None = None
 
 
 def trial_indices(cfg: EvalConfig) -> list[int]:
@@ -233,6 +235,8 @@ def evaluate_checkpoint(
     summary_in = ck.load_data_summary(path)
     check_trained_for(task, summary_in.get("tasks"), str(path))
     policy = load_policy(path)
+    if cfg.plan_positions is not None:  # an inference-only field: the weights do not depend on it
+        policy.cfg = dataclasses.replace(policy.cfg, plan_positions=cfg.plan_positions).validate()
     mcfg = policy.cfg
     check_plan(cfg.plan, mcfg, task)
     if (

@@ -493,7 +493,19 @@ class Traj2ActionPolicy(nn.Module):
         out = {"action": self._unnorm(C.ACTION, x_act[..., : cfg.action_dim])}
         if x_traj is not None:
             out["trajectory"] = self._unnorm(C.TRAJECTORY, x_traj[..., : cfg.trajectory_dim])
+            out["action"] = self.executed_action(observation, out["action"], out["trajectory"])
         return out
+
+    def executed_action(self, observation: Mapping, action: Tensor, trajectory: Tensor) -> Tensor:
+        """(B, H, 7) the chunk to execute: ``action`` as sampled, or with ``cfg.plan_positions`` its
+        position deltas replaced by the plan's (B, H, 3) steps from the current endpoint (the raw
+        ``observation.trajectory_state``, the robot's TCP position): ``T[0] - q', T[k] - T[k-1]``."""
+        if not self.cfg.plan_positions:
+            return action
+        start = _vector(observation, C.TRAJECTORY_STATE, 3, action.shape[0], action.device).float()
+        points = trajectory.float()
+        steps = points - torch.cat([start[:, None], points[:, :-1]], dim=1)
+        return torch.cat([steps, action[..., 3:]], dim=-1)
 
     def _guidance(self, prefix: ChunkPrefix, b: int, dev) -> tuple[list, list] | None:
         """Normalised, padded targets and (B, H, D) weights for both chunks; None if nothing is guided."""
