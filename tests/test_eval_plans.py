@@ -67,7 +67,8 @@ def test_the_action_expert_acts_on_the_oracle_plan_it_is_given():
     np.testing.assert_allclose(first["trajectory"][0].numpy(), line)  # the reply shows the plan acted on
     torch.testing.assert_close(first["action"], again["action"])
     assert (first["action"] - other["action"]).abs().max() > 1e-4  # another plan, other actions
-    follows = ReadsPlan(override(untrained.cfg, ["plan_positions=true"]), untrained.stats).eval()
+    free = ["plan_positions=true", "plan_step_limit_m=100"]  # the random start is metres from the plan
+    follows = ReadsPlan(override(untrained.cfg, free), untrained.stats).eval()
     walked = OraclePlanPolicy(follows, lambda: line).sample(obs, noise)["action"][0, :, :3].cumsum(0)
     np.testing.assert_allclose((obs[C.TRAJECTORY_STATE] + walked).numpy(), line, atol=1e-5)  # executed
     noise_only = NoisePlanPolicy(policy).sample(obs, noise)

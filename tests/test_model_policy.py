@@ -238,21 +238,33 @@ def test_cached_sampling_equals_uncached_and_noise_makes_it_deterministic(varian
     assert not torch.allclose(d["action"], a["action"])
 
 
-def test_plan_positions_execute_the_sampled_plan_and_keep_rotation_and_gripper():
+def test_plan_positions_track_the_sampled_plan_and_keep_rotation_and_gripper():
     """With ``plan_positions`` the chunk's summed position deltas walk the plan point by point from the
-    current endpoint; rotation and gripper are the action expert's, and the plan itself is unchanged."""
+    current endpoint, no step longer than ``plan_step_limit_m``; rotation and gripper are the action
+    expert's, and the plan itself is unchanged."""
     policy, cfg = _policy("traj2action")
-    follows, _ = _policy("traj2action", "plan_positions=true")
+    free, _ = _policy("traj2action", "plan_positions=true", "plan_step_limit_m=100")
+    limited, _ = _policy("traj2action", "plan_positions=true")
     obs = synthetic_batch(cfg, 2)
     a = policy.eval().sample(obs, noise=_noise(cfg, 2))
-    b = follows.eval().sample(obs, noise=_noise(cfg, 2))
-    torch.testing.assert_close(b["trajectory"], a["trajectory"])
-    torch.testing.assert_close(b["action"][..., 3:], a["action"][..., 3:])
+    b = free.eval().sample(obs, noise=_noise(cfg, 2))
+    c = limited.eval().sample(obs, noise=_noise(cfg, 2))
+    for out in (b, c):
+        torch.testing.assert_close(out["trajectory"], a["trajectory"])
+        torch.testing.assert_close(out["action"][..., 3:], a["action"][..., 3:])
     walked = obs[C.TRAJECTORY_STATE][:, None] + torch.cumsum(b["action"][..., :3], dim=1)
     torch.testing.assert_close(walked, b["trajectory"], atol=1e-5, rtol=0)
-    assert not torch.allclose(a["action"][..., :3], b["action"][..., :3])
+    steps = c["action"][..., :3].norm(dim=-1)  # unit stats: the plan lies metres from the start
+    assert steps.max() <= 0.03 + 1e-6 and steps.min() > 0.03 - 1e-4
+    # A plan that starts at the endpoint and moves slower than the limit is executed exactly.
+    start = torch.tensor([[0.4, 0.0, 0.3]])
+    slow = start[:, None] + torch.arange(1, cfg.chunk + 1)[None, :, None] * torch.tensor([0.01, 0.0, -0.02])
+    steps = limited.executed_action({C.TRAJECTORY_STATE: start}, a["action"][:1], slow)[..., :3]
+    torch.testing.assert_close(start[:, None] + steps.cumsum(1), slow)
     with pytest.raises(ConfigError, match="plan_positions needs a trajectory expert"):
         _cfg("baseline", "plan_positions=true").validate()
+    with pytest.raises(ConfigError, match="plan_step_limit_m must be finite and > 0"):
+        _cfg("traj2action", "plan_step_limit_m=0").validate()
 
 
 def test_stacked_expert_weights_are_reused_until_a_weight_changes():

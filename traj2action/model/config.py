@@ -111,12 +111,14 @@ class ModelConfig:
     # expert on robot rows alone; with this on, traj2action minus naive_cotrain measures what the plan adds
     # on top of the human action labels, and naive_cotrain minus it what those labels add.
     human_action_labels: bool = False
-    # Study, off by default: the action chunk's position deltas are the sampled plan's own steps (from the
-    # current endpoint to point 0, then point to point), the action expert giving rotation and gripper. A
-    # robot row's trajectory is its TCP path at the action rate, so the recorded deltas are exactly these
-    # steps; this executes the plan by construction where an action expert trained on few robot demos
-    # does not follow one (docs/results.md, thirteenth session). Inference only: training is unchanged.
+    # Study, off by default: the action chunk's position deltas track the sampled plan's points from the
+    # current endpoint (at most plan_step_limit_m a step; the robot operator moves <= 2.8 cm per 0.1 s),
+    # the action expert giving rotation and gripper. A robot row's trajectory is its TCP path at the action
+    # rate, so its recorded deltas are exactly the plan's steps; this executes the plan by construction
+    # where an action expert trained on few robot demos does not follow one (docs/results.md, thirteenth
+    # session). Inference only: training is unchanged.
     plan_positions: bool = False
+    plan_step_limit_m: float = 0.03
     trajectory_loss_weight: float = 1.0
     action_loss_weight: float = 1.0
     loss_on_padding: bool = True
@@ -182,6 +184,8 @@ class ModelConfig:
             raise ConfigError(
                 f"human_action_labels needs a variant that trains on human rows, not {self.variant!r}"
             )
+        if not 0.0 < self.plan_step_limit_m < float("inf"):
+            raise ConfigError(f"plan_step_limit_m must be finite and > 0, got {self.plan_step_limit_m}")
         if self.plan_positions and not self.has_trajectory_expert:
             raise ConfigError(
                 f"plan_positions needs a trajectory expert's plan; variant {self.variant!r} has none"

@@ -497,15 +497,22 @@ class Traj2ActionPolicy(nn.Module):
         return out
 
     def executed_action(self, observation: Mapping, action: Tensor, trajectory: Tensor) -> Tensor:
-        """(B, H, 7) the chunk to execute: ``action`` as sampled, or with ``cfg.plan_positions`` its
-        position deltas replaced by the plan's (B, H, 3) steps from the current endpoint (the raw
-        ``observation.trajectory_state``, the robot's TCP position): ``T[0] - q', T[k] - T[k-1]``."""
+        """(B, H, 7) the chunk to execute: ``action`` as sampled, or with ``cfg.plan_positions`` position
+        deltas that track the plan's (B, H, 3) points from the current endpoint (the raw
+        ``observation.trajectory_state``, the robot's TCP position), each step towards point k limited to
+        ``cfg.plan_step_limit_m``: a sampled plan need not start where the robot is, and one long first
+        step would be unsafe. Where the plan starts at the endpoint these are its own steps."""
         if not self.cfg.plan_positions:
             return action
-        start = _vector(observation, C.TRAJECTORY_STATE, 3, action.shape[0], action.device).float()
-        points = trajectory.float()
-        steps = points - torch.cat([start[:, None], points[:, :-1]], dim=1)
-        return torch.cat([steps, action[..., 3:]], dim=-1)
+        pos = _vector(observation, C.TRAJECTORY_STATE, 3, action.shape[0], action.device).float()
+        limit = self.cfg.plan_step_limit_m
+        steps = []
+        for point in trajectory.float().unbind(1):  # H points, each (B, 3)
+            d = point - pos
+            d = d * (limit / d.norm(dim=-1, keepdim=True).clamp_min(limit))
+            steps.append(d)
+            pos = pos + d
+        return torch.cat([torch.stack(steps, 1), action[..., 3:]], dim=-1)
 
     def _guidance(self, prefix: ChunkPrefix, b: int, dev) -> tuple[list, list] | None:
         """Normalised, padded targets and (B, H, D) weights for both chunks; None if nothing is guided."""
