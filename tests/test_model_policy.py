@@ -267,6 +267,28 @@ def test_plan_positions_track_the_sampled_plan_and_keep_rotation_and_gripper():
         _cfg("traj2action", "plan_step_limit_m=0").validate()
 
 
+def test_an_endpoint_frame_trains_on_displacements_and_samples_world_points():
+    """``trajectory_frame=endpoint``: the tokens are the points less the current endpoint over the std (the
+    training target and RTC's guide alike), and samples come back in the world frame."""
+    world, cfg = _policy("traj2action")
+    rel, rcfg = _policy("traj2action", "trajectory_frame=endpoint")
+    batch = synthetic_batch(cfg, 3, human_rows=1)
+    points, start = batch[C.TRAJECTORY], batch[C.TRAJECTORY_STATE]
+    _, std = rel._stat(C.TRAJECTORY, points.device)
+    target, _ = rel._trajectory_target(batch, 3, points.device)
+    torch.testing.assert_close(target[..., :3], (points - start[:, None]) / std)
+    torch.testing.assert_close(rel.trajectory_out(batch, rel.trajectory_in(batch, points)), points)
+    torch.testing.assert_close(world.trajectory_out(batch, world.trajectory_in(batch, points)), points)
+    moved = {**batch, C.TRAJECTORY_STATE: start + 0.5}  # the same tokens mean points 0.5 m further
+    x = rel.trajectory_in(batch, points)
+    torch.testing.assert_close(rel.trajectory_out(moved, x), points + 0.5)
+    torch.testing.assert_close(world.trajectory_out(moved, x), world.trajectory_out(batch, x))
+    out = rel.eval().sample(batch, noise=_noise(rcfg, 3))
+    assert out["trajectory"].shape == (3, rcfg.chunk, 3)
+    with pytest.raises(ConfigError, match="trajectory_frame must be one of"):
+        _cfg("traj2action", "trajectory_frame=camera").validate()
+
+
 def test_stacked_expert_weights_are_reused_until_a_weight_changes():
     policy, cfg = _policy("traj2action")
     policy.eval()

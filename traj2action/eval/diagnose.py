@@ -262,8 +262,8 @@ def sample_with_trajectory(
             x_traj = x_traj + policy._trajectory_step(t, dt) * v_traj.float()
     out = {"action": policy._unnorm(C.ACTION, x_act[..., : cfg.action_dim])}
     if mode != "noise" and x_traj is not None:  # the plan the actions were given (plan_positions executes it)
-        plan = policy._unnorm(
-            C.TRAJECTORY, (x_traj if mode == "plan" else trajectory)[..., : cfg.trajectory_dim]
+        plan = policy.trajectory_out(
+            observation, (x_traj if mode == "plan" else trajectory)[..., : cfg.trajectory_dim]
         )
         out["action"] = policy.executed_action(observation, out["action"], plan)
         if mode == "plan":

@@ -38,7 +38,7 @@ class _PlanPolicy:
         self.policy.eval()
         return self
 
-    def _trajectory(self, b: int, dev: torch.device) -> Tensor | None:
+    def _trajectory(self, observation, b: int, dev: torch.device) -> Tensor | None:
         """(B, H, max_trajectory_dim) normalised ground-truth trajectory, or None."""
         return None
 
@@ -53,7 +53,7 @@ class _PlanPolicy:
                 "action": torch.randn(b, cfg.chunk, cfg.max_action_dim, device=dev),
                 "trajectory": torch.randn(b, cfg.chunk, cfg.max_trajectory_dim, device=dev),
             }
-        trajectory = self._trajectory(b, dev)
+        trajectory = self._trajectory(observation, b, dev)
         ctx = torch.autocast(dev.type, dtype=autocast_dtype) if autocast_dtype else contextlib.nullcontext()
         with ctx:
             return sample_with_trajectory(
@@ -85,7 +85,7 @@ class OraclePlanPolicy(_PlanPolicy):
         self.plan_fn = plan_fn
         self._plan: Tensor | None = None
 
-    def _trajectory(self, b: int, dev: torch.device) -> Tensor:
+    def _trajectory(self, observation, b: int, dev: torch.device) -> Tensor:
         cfg = self.cfg
         if b != 1:
             raise ValueError(f"an oracle plan is one scene's: sample one observation at a time, got {b}")
@@ -95,7 +95,7 @@ class OraclePlanPolicy(_PlanPolicy):
                 f"oracle plan must be finite ({cfg.chunk}, {cfg.trajectory_dim}), got {plan.shape}"
             )
         self._plan = plan[None]  # (1, H, 3)
-        norm = self.policy._norm(C.TRAJECTORY, self._plan)
+        norm = self.policy.trajectory_in(observation, self._plan)
         return torch.nn.functional.pad(norm, (0, cfg.max_trajectory_dim - cfg.trajectory_dim))
 
     def sample(self, observation, noise=None, num_steps=None, autocast_dtype=None, **kw) -> dict[str, Tensor]:

@@ -15,6 +15,7 @@ from traj2action.config import ConfigError, Registry, frozen
 
 Variant = C.Variant
 VARIANTS: tuple[str, ...] = C.VARIANTS
+TRAJECTORY_FRAMES = ("world", "endpoint")  # ModelConfig.trajectory_frame
 
 
 @frozen
@@ -106,6 +107,11 @@ class ModelConfig:
     # the plan runs ahead: at action time t it is at max((t - l) / (1 - l), time_offset), clean once the
     # actions reach t = l (a departure from the paper, for studying whether the actions follow the plan).
     trajectory_time_lead: float = 0.0
+    # The frame of the trajectory tokens: "world" (the paper: absolute points, mean-std normalised) or, a
+    # study, "endpoint" (the points less the current endpoint, over the trajectory std): the frame the state
+    # presets' environment state is in, so a plan need not add the absolute position to reach a target.
+    # Samples are world-frame either way.
+    trajectory_frame: str = "world"
     # Study, off by default: human rows also train the action expert, labelled as naive_cotrain labels them
     # (their trajectory's position deltas). The paper (and the public code's intent) trains the action
     # expert on robot rows alone; with this on, traj2action minus naive_cotrain measures what the plan adds
@@ -189,6 +195,10 @@ class ModelConfig:
         if self.plan_positions and not self.has_trajectory_expert:
             raise ConfigError(
                 f"plan_positions needs a trajectory expert's plan; variant {self.variant!r} has none"
+            )
+        if self.trajectory_frame not in TRAJECTORY_FRAMES:
+            raise ConfigError(
+                f"trajectory_frame must be one of {TRAJECTORY_FRAMES}, got {self.trajectory_frame!r}"
             )
         if not 0.0 <= self.trajectory_time_lead < 1.0:
             raise ConfigError(f"trajectory_time_lead must be in [0, 1), got {self.trajectory_time_lead}")

@@ -429,7 +429,7 @@ class Traj2ActionPolicy(nn.Module):
 
     def _trajectory_target(self, batch: Mapping, b: int, dev) -> tuple[Tensor, Tensor]:
         cfg, h = self.cfg, self.cfg.chunk
-        traj = self._norm(C.TRAJECTORY, _chunk(batch, C.TRAJECTORY, h, cfg.trajectory_dim, b, dev))
+        traj = self.trajectory_in(batch, _chunk(batch, C.TRAJECTORY, h, cfg.trajectory_dim, b, dev))
         step_ok = self._steps(batch, C.TRAJECTORY_IS_PAD, b, dev)
         dim_ok = torch.zeros(b, h, cfg.max_trajectory_dim, dtype=torch.bool, device=dev)
         dim_ok[..., : cfg.trajectory_dim] = True
@@ -467,7 +467,7 @@ class Traj2ActionPolicy(nn.Module):
         with ctx:
             b = _batch_size(observation)
             x_act, x_traj = self._initial_noise(noise, b, dev)
-            guide = self._guidance(prefix, b, dev) if prefix is not None else None
+            guide = self._guidance(prefix, observation, b, dev) if prefix is not None else None
             # Guidance's vector-Jacobian products need the differentiable (reference) kernel.
             reference = guide is not None or cfg.denoise_kernel == "reference"
             step = self.velocity if not use_cache else self._cached_velocity(observation, reference)
@@ -492,9 +492,27 @@ class Traj2ActionPolicy(nn.Module):
                     x_traj = x_traj + self._trajectory_step(t, dt) * v_traj
         out = {"action": self._unnorm(C.ACTION, x_act[..., : cfg.action_dim])}
         if x_traj is not None:
-            out["trajectory"] = self._unnorm(C.TRAJECTORY, x_traj[..., : cfg.trajectory_dim])
+            out["trajectory"] = self.trajectory_out(observation, x_traj[..., : cfg.trajectory_dim])
             out["action"] = self.executed_action(observation, out["action"], out["trajectory"])
         return out
+
+    def trajectory_in(self, observation: Mapping, points: Tensor) -> Tensor:
+        """(B, L, 3) world-frame points -> the trajectory tokens' normalised units: mean-std in the world
+        frame, or with ``cfg.trajectory_frame == "endpoint"`` the points less the current endpoint (the raw
+        ``observation.trajectory_state``) over the trajectory std."""
+        mean, std = self._stat(C.TRAJECTORY, points.device)
+        if self.cfg.trajectory_frame == "world":
+            return (points.float() - mean) / std
+        start = _vector(observation, C.TRAJECTORY_STATE, 3, points.shape[0], points.device)
+        return (points.float() - start[:, None]) / std
+
+    def trajectory_out(self, observation: Mapping, x: Tensor) -> Tensor:
+        """(B, L, 3) normalised trajectory tokens -> world-frame points (the inverse of :meth:`trajectory_in`)."""
+        mean, std = self._stat(C.TRAJECTORY, x.device)
+        if self.cfg.trajectory_frame == "world":
+            return x.float() * std + mean
+        start = _vector(observation, C.TRAJECTORY_STATE, 3, x.shape[0], x.device)
+        return x.float() * std + start[:, None]
 
     def executed_action(self, observation: Mapping, action: Tensor, trajectory: Tensor) -> Tensor:
         """(B, H, 7) the chunk to execute: ``action`` as sampled, or with ``cfg.plan_positions`` position
@@ -514,7 +532,7 @@ class Traj2ActionPolicy(nn.Module):
             pos = pos + d
         return torch.cat([torch.stack(steps, 1), action[..., 3:]], dim=-1)
 
-    def _guidance(self, prefix: ChunkPrefix, b: int, dev) -> tuple[list, list] | None:
+    def _guidance(self, prefix: ChunkPrefix, observation: Mapping, b: int, dev) -> tuple[list, list] | None:
         """Normalised, padded targets and (B, H, D) weights for both chunks; None if nothing is guided."""
         cfg, h = self.cfg, self.cfg.chunk
         act = torch.as_tensor(prefix.action, dtype=torch.float32, device=dev)
@@ -527,14 +545,14 @@ class Traj2ActionPolicy(nn.Module):
             return None
         w = prefix_weights(h, overlap, prefix.delay).to(dev)[None, :, None]  # (1, H, 1)
 
-        def target(key: str, x: Tensor, dim: int, max_dim: int) -> tuple[Tensor, Tensor]:
+        def target(normalised: Tensor, dim: int, max_dim: int) -> tuple[Tensor, Tensor]:
             y = torch.zeros(b, h, max_dim, device=dev)
-            y[:, :overlap, :dim] = self._norm(key, x)
+            y[:, :overlap, :dim] = normalised
             real = torch.zeros(1, 1, max_dim, device=dev)
             real[..., :dim] = 1.0  # padded dims are not guided
             return y, (w * real).expand(b, h, max_dim)
 
-        y_act, w_act = target(C.ACTION, act, cfg.action_dim, cfg.max_action_dim)
+        y_act, w_act = target(self._norm(C.ACTION, act), cfg.action_dim, cfg.max_action_dim)
         targets, weights = [y_act, None], [w_act, None]
         if cfg.has_trajectory_expert and prefix.trajectory is not None:
             traj = torch.as_tensor(prefix.trajectory, dtype=torch.float32, device=dev)
@@ -542,7 +560,9 @@ class Traj2ActionPolicy(nn.Module):
                 raise InputError(
                     f"prefix trajectory must be (B={b}, L={overlap}, {cfg.trajectory_dim}), got {tuple(traj.shape)}"
                 )
-            targets[1], weights[1] = target(C.TRAJECTORY, traj, cfg.trajectory_dim, cfg.max_trajectory_dim)
+            targets[1], weights[1] = target(
+                self.trajectory_in(observation, traj), cfg.trajectory_dim, cfg.max_trajectory_dim
+            )
         elif cfg.has_trajectory_expert:  # a plan without its previous points is left free
             targets[1] = torch.zeros(b, h, cfg.max_trajectory_dim, device=dev)
             weights[1] = torch.zeros_like(targets[1])
