@@ -64,6 +64,14 @@ def test_a_scales_human_reach_reaches_its_human_data_only():
     assert all("direct" not in d.name for s in suites.suite_main(SCALES["tiny"]) for d in s.human)
 
 
+def test_data_recorded_past_success_gets_its_own_folder():
+    from traj2action.experiments.pipeline import DataSpec
+
+    plain = DataSpec(task="pwb", embodiment="robot", episodes=5)
+    longer = dataclasses.replace(plain, after_success=0.5)
+    assert plain.name == "pwb_robot_5ep_s0_96px" and longer.name == "pwb_robot_after0.5s_5ep_s0_96px"
+
+
 def test_seeded_suites_train_every_run_once_per_seed():
     from traj2action.experiments.suites import SEEDED_SUITES, over_seeds
 

@@ -299,3 +299,33 @@ def test_collect_records_the_reach_and_refuses_it_for_the_robot(tmp_path):
         collect("pwb", "robot", 1, tmp_path / "r", reach="direct", progress=False)
     with pytest.raises(ValueError, match="reach must be one of"):
         collect("pwb", "human", 1, tmp_path / "x", reach="sideways", progress=False)
+
+
+@pytest.mark.parametrize("embodiment", ["robot", "human"])
+def test_recording_past_success_ends_a_pwb_demo_above_the_threshold_not_on_it(embodiment):
+    """Without ``after_success`` every PWB demo ends at its first frame over the 10 cm lift, so a plan
+    trained on it ends on the threshold; 0.5 s more carries the bottle well past it, and the attempt
+    still counts as the success it was."""
+    from traj2action.sim.collection import _run_episode
+
+    env = make_env("pwb", embodiment=embodiment, image_size=16, render=False)
+
+    def lift(frame):  # the bottle's height: environment state is relative to the endpoint
+        return frame["observation.environment_state"][2] + frame[TRAJECTORY_STATE][2]
+
+    frames, _, info = _run_episode(env, 3, None)
+    longer, grips, more = _run_episode(env, 3, None, after_success=0.5)
+    assert info["success"] and more["success"]
+    assert len(longer) == len(frames) + 15 and len(grips) == len(longer) - 1
+    assert 0.1 < lift(frames[-1]) < 0.12 and lift(longer[-1]) > 0.15
+    for a, b in zip(frames, longer, strict=False):  # the same demonstration up to its success
+        np.testing.assert_array_equal(a[TRAJECTORY_STATE], b[TRAJECTORY_STATE])
+
+
+def test_collect_records_after_success_and_refuses_negative_times(tmp_path):
+    collect("pwb", "robot", 1, tmp_path / "r", seed=0, image_size=16, progress=False, after_success=0.5)
+    record = json.loads((tmp_path / "r" / "meta" / "sim_collection.json").read_text())
+    assert record["settings"]["after_success"] == 0.5  # so --resume refuses to mix the two
+    with pytest.raises(ValueError, match="after_success must be a finite number of seconds >= 0"):
+        collect("pwb", "robot", 1, tmp_path / "x", after_success=-1.0, progress=False)
+    assert not (tmp_path / "x").exists()

@@ -40,6 +40,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="human only: reach for each object from above it as a gripper must (hover), or in one arc as "
         "people do (direct; docs/simulation.md)",
     )
+    c.add_argument(
+        "--after-success",
+        type=float,
+        default=0.0,
+        help="seconds each demonstration goes on being recorded past its first successful frame, the "
+        "operator finishing its plan (default 0: it stops there; docs/simulation.md)",
+    )
     c.add_argument("--overwrite", action="store_true", help="delete what --out holds and start again")
     c.add_argument(
         "--resume",
@@ -79,6 +86,7 @@ def _collect(args: argparse.Namespace) -> int:
         resume=args.resume,
         push=args.push,
         reach=args.reach,
+        after_success=args.after_success,
     )
     print(json.dumps(summary))
     return 0

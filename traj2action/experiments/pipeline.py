@@ -46,13 +46,20 @@ class DataSpec:
     tray: str | None = None  # PTT only: restrict the target tray (the zero-shot experiment)
     push: float = 0.0  # m: recovery demonstrations, each from the end of a nudge (traj2action.sim.collection)
     reach: str = "hover"  # human only: how the hand reaches for an object (traj2action.sim.experts)
+    after_success: float = (
+        0.0  # s recorded past each demo's first successful frame (traj2action.sim.collection)
+    )
 
     @property
     def name(self) -> str:
         tray = f"_{self.tray}" if self.tray else ""
         push = f"_push{round(self.push * 1000)}mm" if self.push else ""
         reach = f"_{self.reach}" if self.reach != "hover" else ""
-        return f"{self.task}_{self.embodiment}{tray}{push}{reach}_{self.episodes}ep_s{self.seed}_{self.image_size}px"
+        after = f"_after{self.after_success:g}s" if self.after_success else ""
+        return (
+            f"{self.task}_{self.embodiment}{tray}{push}{reach}{after}_{self.episodes}ep_s{self.seed}_"
+            f"{self.image_size}px"
+        )
 
 
 @frozen
@@ -101,6 +108,7 @@ def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Pa
         tray=spec.tray,
         push=spec.push,
         reach=spec.reach,
+        after_success=spec.after_success,
         progress=progress,
     )
     mark_collected(out, spec, time.monotonic() - t0)

@@ -125,15 +125,23 @@ class _Push:
 
 
 def _run_episode(
-    env: SimEnv, seed: int, tray: str | None, push: float = 0.0, reach: str = "hover"
+    env: SimEnv,
+    seed: int,
+    tray: str | None,
+    push: float = 0.0,
+    reach: str = "hover",
+    after_success: float = 0.0,
 ) -> tuple[list[dict], list[float], dict]:
     """One scripted attempt: (observations incl. the final one, gripper commands, final info). With
-    ``push``, only what follows the nudge (module docstring); an attempt that ends first is a failure."""
+    ``push``, only what follows the nudge (module docstring); an attempt that ends first is a failure.
+    ``after_success`` (s): a successful attempt goes on being recorded this long, the operator finishing its
+    plan, where it otherwise stops at the first frame that counts as success."""
     env.reset(seed=seed, options={"tray": tray} if tray else None)
     expert = make_expert(env, np.random.default_rng(seed), reach)
     nudge = _Push(expert, push, env.control_hz, np.random.default_rng([seed, 1])) if push > 0 else None
     obs = env.observe(render=True)
     frames, grips = [obs], []
+    extra = -1  # control steps still to record after success; -1 before it
     while True:
         action = expert.act()
         if nudge is not None:
@@ -141,6 +149,13 @@ def _run_episode(
         obs, _, terminated, truncated, info = env.step(action)
         frames.append(obs)
         grips.append(float(action[6]))
+        if extra < 0 and info["success"] and after_success > 0:
+            extra, final = round(after_success * env.control_hz), info
+        if extra > 0 and not truncated:
+            extra -= 1
+            continue
+        if extra >= 0:  # the attempt's outcome is its success, whatever the extra steps did
+            info, terminated = final, True
         if terminated or truncated:
             if nudge is None:
                 return frames, grips, info
@@ -218,6 +233,7 @@ def collect(
     resume: bool = False,
     push: float = 0.0,
     reach: str = "hover",
+    after_success: float = 0.0,
 ) -> dict:
     """Write ``episodes`` successful scripted demonstrations; returns a summary (counts, timing).
 
@@ -227,6 +243,8 @@ def collect(
     records the settings and the seeds used), giving the dataset an uninterrupted run would have written.
     ``push`` (m, robot only) records recovery demonstrations instead (module docstring). ``reach`` (human
     only) is how the hand reaches for an object (``traj2action.sim.experts.HUMAN_REACHES``).
+    ``after_success`` (s) goes on recording each demonstration that long past its first successful frame,
+    so its last trajectory points lie past the success threshold, not on it (docs/simulation.md).
     """
     from traj2action.data import DatasetWriter
 
@@ -244,6 +262,10 @@ def collect(
         settings["push"] = push
     if reach != "hover":  # recorded only when set, as push
         settings["reach"] = reach
+    if after_success:  # recorded only when set, as push
+        settings["after_success"] = after_success
+    if not 0.0 <= after_success < float("inf"):
+        raise ValueError(f"after_success must be a finite number of seconds >= 0, got {after_success}")
     if reach not in HUMAN_REACHES or (reach != "hover" and embodiment != "human"):
         raise ValueError(
             f"reach must be one of {sorted(HUMAN_REACHES)} and applies to human demonstrations only, got "
@@ -291,7 +313,7 @@ def collect(
         for attempt in range(start, len(seeds)):
             if saved >= episodes:
                 break
-            frames, grips, info = _run_episode(env, int(seeds[attempt]), tray, push, reach)
+            frames, grips, info = _run_episode(env, int(seeds[attempt]), tray, push, reach, after_success)
             if not info["success"]:
                 failures += 1
                 bar.set_postfix(failed=failures)
