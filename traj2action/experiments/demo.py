@@ -1,9 +1,12 @@
 """The end-to-end demo (``make demo``): collect PWB demonstrations of the simulated robot and human hand,
 train a ``baseline`` (pi0, robot data only) and a ``traj2action`` policy (+ trajectory expert + human
-data), evaluate both on the fixed PWB configurations, print a table and write plots.
+data), evaluate both on the fixed PWB configurations, and the ``traj2action`` checkpoint once more
+executing its own plan's positions (``model.plan_positions``); print a table and write plots.
 
-Scales: ``default`` takes about 20 minutes on this project's 2-core CPU, the two variants training side
-by side (state-based policies; docs/training.md); ``tiny`` is a smoke test of every step in about a minute.
+Scales: ``default`` is the benchmark's scarce-robot PWB setting (5 robot and 120 human demos, 1,500 steps,
+50 trials; docs/results.md) and takes about 40 minutes on this project's 2-core CPU, the two variants
+training side by side (state-based policies; docs/training.md); ``tiny`` is a smoke test of every step in
+about a minute.
 """
 
 from __future__ import annotations
@@ -23,26 +26,23 @@ from .pipeline import DataSpec, RunSpec, Scale, ensure_dataset, ensure_evaluated
 @frozen
 class DemoScale(Scale):
     max_steps: int | None = None  # per trial; None: the task's time limit
+    traj_overrides: tuple[str, ...] = ()  # the traj2action run's own settings, after ``overrides``
 
 
 SCALES = {
     "default": DemoScale(
-        robot_demos=30,
-        human_demos=60,
+        # PWB at the benchmark's scale (main's PWB runs and data seeds), where the baseline is off its
+        # ceiling: chosen on the validation split (docs/results.md, thirteenth session).
+        robot_demos=5,
+        human_demos=120,
         preset="sim-state",
-        steps=600,
-        trials=20,
+        steps=1500,
+        trials=50,
         image_size=96,
         # One torch thread: on this shared 2-core machine it trains >10x faster than two (docs/training.md).
-        # Human rows beside the full robot batch, half as many (the fidelity suite's rule, docs/results.md).
-        overrides=(
-            "save_every=300",
-            "schedule.warmup_steps=50",
-            "schedule.decay_steps=600",
-            "torch_threads=1",
-            "compile=true",
-            "data.human_batch_size=16",
-        ),
+        overrides=("save_every=500", "schedule.decay_steps=1500", "torch_threads=1", "compile=true"),
+        # The plan runs ahead of the actions in flow time (a study beyond the paper; validation 46 vs 36).
+        traj_overrides=("model.trajectory_time_lead=0.5",),
     ),
     "tiny": DemoScale(
         robot_demos=2,
@@ -82,24 +82,32 @@ def demo_runs(scale: DemoScale, seed: int = 0) -> list[RunSpec]:
         overrides=scale.overrides,
         trials=scale.trials,
     )
+    traj = {**common, "overrides": (*scale.overrides, *scale.traj_overrides)}
     return [
         RunSpec(name="baseline", variant="baseline", **common),
-        RunSpec(name="traj2action", variant="traj2action", human=human, **common),
+        RunSpec(name="traj2action", variant="traj2action", human=human, **traj),
     ]
 
 
+PLAN_EXECUTED = "traj2action, plan executed"  # the traj2action checkpoint with model.plan_positions
+
+
 def format_table(rows: list[dict[str, Any]]) -> str:
-    head = f"{'variant':<12} {'robot':>5} {'human':>5} {'steps':>5} {'train min':>9} {'score':>7}  95% CI"
+    head = f"{'variant':<27} {'robot':>5} {'human':>5} {'steps':>5} {'train min':>9} {'score':>7}  95% CI"
     lines = [head, "-" * len(head)]
     footer = (
-        f"One training seed and {rows[0]['trials']} trials per row: PWB success moves 10-30 points between "
-        "seeds, so this table shows the pipeline working, not which variant is better. The comparison over "
-        "3 seeds and 50 trials is docs/results.md, 'Fidelity' (traj2action experiment fidelity)."
+        f"One training seed and {rows[0]['trials']} trials per row, so this table shows the pipeline and the "
+        "effect at one seed: PWB success moves 10-30 points between seeds. 'traj2action' acts with its action "
+        "expert (the paper's method, the plan ahead in flow time); 'plan executed' is the same checkpoint "
+        "moving along its own plan's points (model.plan_positions, a departure from the paper): an action "
+        "expert trained on 5 robot demos does not follow a plan, not even the operator's own. Over 3 seeds "
+        "on these settings: baseline 17.3%, traj2action 32.0%, plan executed 56.0%, naive co-training "
+        "80.7% (docs/results.md, thirteenth session)."
     )
     for r in rows:
         lo, hi = r["ci95"]
         lines.append(
-            f"{r['variant']:<12} {r['robot_demos']:>5} {r['human_demos']:>5} {r['steps']:>5} "
+            f"{r['variant']:<27} {r['robot_demos']:>5} {r['human_demos']:>5} {r['steps']:>5} "
             f"{r['train_min']:>9.1f} {100 * r['score']:>6.1f}%  [{100 * lo:.0f}, {100 * hi:.0f}]"
         )
     return "\n".join([*lines, "", textwrap.fill(footer, 110)])
@@ -114,9 +122,12 @@ def plot_demo(path: Path, rows: list[dict[str, Any]], run_dirs: list[Path]) -> N
 
     from traj2action.train.trainer import read_metrics
 
-    fig, (ax_loss, ax_score) = plt.subplots(1, 2, figsize=(10, 3.8))
-    for row, run in zip(rows, run_dirs, strict=True):
-        m = read_metrics(run)
+    fig, (ax_loss, ax_score) = plt.subplots(1, 2, figsize=(11, 3.8))
+    trained = {r["run"]: run for r, run in zip(rows, run_dirs, strict=True)}  # one curve a training run
+    for row in rows:
+        if row["variant"] == PLAN_EXECUTED:
+            continue
+        m = read_metrics(trained[row["run"]])
         if m:
             ax_loss.plot(
                 [x["step"] for x in m], [x["action_loss"] for x in m], label=f"{row['variant']} action"
@@ -139,7 +150,8 @@ def plot_demo(path: Path, rows: list[dict[str, Any]], run_dirs: list[Path]) -> N
         [100 * (r["score"] - r["ci95"][0]) for r in rows],
         [100 * (r["ci95"][1] - r["score"]) for r in rows],
     ]
-    ax_score.bar(names, scores, yerr=err, capsize=6, color=["#999999", "#2a7ab9"][: len(rows)])
+    ax_score.bar(names, scores, yerr=err, capsize=6, color=["#999999", "#2a7ab9", "#e08a2c"][: len(rows)])
+    ax_score.tick_params(axis="x", labelsize=8)
     ax_score.set_ylim(0, 100)
     ax_score.set_ylabel(f"{TASK.upper()} success (%)")
     ax_score.set_title(f"evaluation ({rows[0]['trials']} trials, 95% Wilson CI)")
@@ -148,14 +160,18 @@ def plot_demo(path: Path, rows: list[dict[str, Any]], run_dirs: list[Path]) -> N
     plt.close(fig)
 
 
-def _train_and_evaluate(spec: RunSpec, out: Path, scale: DemoScale, progress: bool) -> tuple[dict, str]:
-    """One variant: train (or reuse) and evaluate; its results row and run folder. A demo job (its thread
-    budget is the run's own ``torch_threads`` override)."""
+def _train_and_evaluate(spec: RunSpec, out: Path, scale: DemoScale, progress: bool) -> list[tuple[dict, str]]:
+    """One variant: train (or reuse) and evaluate; its results rows and run folder (a trajectory-expert run
+    twice: as trained, and executing its plan's positions). A demo job (its thread budget is the run's own
+    ``torch_threads`` override)."""
     run = ensure_trained(out / "runs", out / "data", spec, progress=progress)
     print(f"[demo] {spec.name}: trained; evaluating on {spec.trials} {TASK.upper()} trials", file=sys.stderr)
     eval_fields = {"max_steps": scale.max_steps} if scale.max_steps else {}
-    report = ensure_evaluated(run, spec, progress=progress, **eval_fields)
-    return result_row(run, spec, report), str(run)
+    rows = [(result_row(run, spec, ensure_evaluated(run, spec, progress=progress, **eval_fields)), str(run))]
+    if spec.variant == "traj2action":
+        report = ensure_evaluated(run, spec, progress=progress, plan_positions=True, **eval_fields)
+        rows.append(({**result_row(run, spec, report), "variant": PLAN_EXECUTED}, str(run)))
+    return rows
 
 
 def run_demo(
@@ -182,13 +198,13 @@ def run_demo(
     print(f"[demo] train and evaluate {', '.join(s.name for s in specs)} ({jobs} at a time)", file=sys.stderr)
     shown = specs[-1].name  # one progress bar at a time on the terminal
     if jobs == 1:
-        done = [_train_and_evaluate(s, out, scale, progress) for s in specs]
+        done = [row for s in specs for row in _train_and_evaluate(s, out, scale, progress)]
     else:
         with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
             futures = [
                 pool.submit(_train_and_evaluate, s, out, scale, progress and s.name == shown) for s in specs
             ]
-            done = [f.result() for f in futures]
+            done = [row for f in futures for row in f.result()]
     rows = [row for row, _ in done]
     run_dirs = [Path(run) for _, run in done]
     plot_demo(out / "demo.png", rows, run_dirs)

@@ -191,6 +191,7 @@ def ensure_evaluated(
         eval_fields = {**eval_fields, "configs": tuple(spec.eval_configs)}
     cfg = EvalConfig(trials=spec.trials, split=spec.eval_split, **eval_fields)
     suffix = "" if spec.eval_split == "eval" else f"_{spec.eval_split}"
+    suffix += "_plan_positions" if eval_fields.get("plan_positions") else ""
     out = Path(run_dir) / f"eval_{spec.eval_task}{suffix}"
     report_path = out / "report.json"
     if report_path.is_file():
