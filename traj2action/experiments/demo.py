@@ -4,7 +4,7 @@ data), evaluate both on the fixed PWB configurations, and the ``traj2action`` ch
 executing its own plan's positions (``model.plan_positions``); print a table and write plots.
 
 Scales: ``default`` is the benchmark's scarce-robot PWB setting (5 robot and 120 human demos, 1,500 steps,
-50 trials; docs/results.md) and takes about 40 minutes on this project's 2-core CPU, the two variants
+50 trials; docs/results.md) and takes 40-55 minutes on this project's 2-core CPU, the two variants
 training side by side (state-based policies; docs/training.md); ``tiny`` is a smoke test of every step in
 about a minute.
 """
@@ -41,8 +41,10 @@ SCALES = {
         image_size=96,
         # One torch thread: on this shared 2-core machine it trains >10x faster than two (docs/training.md).
         overrides=("save_every=500", "schedule.decay_steps=1500", "torch_threads=1", "compile=true"),
-        # The plan runs ahead of the actions in flow time (a study beyond the paper; validation 46 vs 36).
-        traj_overrides=("model.trajectory_time_lead=0.5",),
+        # Studies beyond the paper, chosen on validation (docs/results.md, thirteenth session): the plan runs
+        # ahead of the actions in flow time (46 vs 36), in the environment state's endpoint frame (its
+        # executed plan 86 vs 78).
+        traj_overrides=("model.trajectory_time_lead=0.5", "model.trajectory_frame=endpoint"),
     ),
     "tiny": DemoScale(
         robot_demos=2,
@@ -98,11 +100,11 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     footer = (
         f"One training seed and {rows[0]['trials']} trials per row, so this table shows the pipeline and the "
         "effect at one seed: PWB success moves 10-30 points between seeds. 'traj2action' acts with its action "
-        "expert (the paper's method, the plan ahead in flow time); 'plan executed' is the same checkpoint "
-        "moving along its own plan's points (model.plan_positions, a departure from the paper): an action "
-        "expert trained on 5 robot demos does not follow a plan, not even the operator's own. Over 3 seeds "
-        "on these settings: baseline 17.3%, traj2action 32.0%, plan executed 56.0%, naive co-training "
-        "80.7% (docs/results.md, thirteenth session)."
+        "expert (the paper's method; its plan ahead in flow time and in the endpoint frame); 'plan executed' "
+        "is the same checkpoint moving along its own plan's points (model.plan_positions, a departure from "
+        "the paper): an action expert trained on 5 robot demos does not follow a plan, not even the "
+        "operator's own. Over 3 seeds on these settings: baseline 17.3%, traj2action 35.3%, plan executed "
+        "91.3%, naive co-training 80.7% (docs/results.md, thirteenth session)."
     )
     for r in rows:
         lo, hi = r["ci95"]
