@@ -4,7 +4,7 @@ data), evaluate both on the fixed PWB configurations, and the ``traj2action`` ch
 executing its own plan's positions (``model.plan_positions``); print a table and write plots.
 
 Scales: ``default`` is the benchmark's scarce-robot PWB setting (5 robot and 120 human demos, 1,500 steps,
-50 trials; docs/results.md) and takes 40-55 minutes on this project's 2-core CPU, the two variants
+50 trials; docs/results.md) and takes about 30 minutes on this project's 2-core CPU, the two variants
 training side by side (state-based policies; docs/training.md); ``tiny`` is a smoke test of every step in
 about a minute.
 """
