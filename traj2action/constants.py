@@ -63,6 +63,8 @@ MAX_DIM = 32
 
 EMBODIMENTS = ("robot", "human")
 TASKS = ("pwb", "ptt", "srp", "spc")
+# What the action expert acts on in an evaluation (traj2action.eval.plans): its own plan, noise, the operator's.
+PLANS = ("own", "noise", "oracle")
 
 # Gripper hysteresis thresholds used when executing a command (docs/architecture.md).
 GRIPPER_CLOSE_ABOVE = 0.95

@@ -10,6 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
+from traj2action.constants import PLANS
 from traj2action.robot.control_loop import MODES
 
 
@@ -47,14 +48,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--plan",
-        choices=("own", "noise", "oracle"),
+        choices=PLANS,
         default="own",
         help="what the action expert acts on: its own plan, pure-noise trajectory tokens, or the robot "
         "operator's path from the scene as it is (pwb, ptt; tells a wrong plan from an ignored one)",
     )
     p.add_argument(
         "--plan-positions",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
         default=None,
         help="execute the plan's positions: the action chunk's position deltas are the plan's steps, the "
         "action expert gives rotation and gripper (model.plan_positions; default: the checkpoint's)",

@@ -60,11 +60,10 @@ from torch.utils.data import default_collate
 
 from traj2action import constants as C
 from traj2action.config import frozen
-from traj2action.eval.plans import NO_EXPERT, NoisePlanPolicy
+from traj2action.eval.plans import NO_EXPERT, TRAJECTORY_MODES, NoisePlanPolicy, sample_with_trajectory
 
 REPORT = "diagnose.json"
 PLOT = "diagnose.png"
-TRAJECTORY_MODES = ("plan", "ground_truth", "noise")
 PREFIX_MODES = ("prefix_kept", "prefix_dropped")
 PHASES = ("approach", "grasp", "hold")
 # summary.follows_plan: a trajectory swap moves the action velocity by at least this fraction of what an
@@ -213,62 +212,6 @@ def normalised_targets(policy, batch: Mapping) -> tuple[Tensor, Tensor | None]:
     act, _ = policy._action_target(batch, torch.ones(b, dtype=torch.bool, device=dev), b, dev)
     traj = policy._trajectory_target(batch, b, dev)[0] if policy.cfg.has_trajectory_expert else None
     return act, traj
-
-
-def sample_with_trajectory(
-    policy,
-    observation: Mapping,
-    noise_action: Tensor,
-    noise_trajectory: Tensor | None,
-    mode: str = "plan",
-    trajectory: Tensor | None = None,
-    drop_prefix: bool = False,
-    num_steps: int | None = None,
-) -> dict[str, Tensor]:
-    """Euler sampling from t = 1 to 0 through ``policy.velocity``, the trajectory tokens chosen by ``mode``.
-
-    ``plan``: denoised together with the actions (what ``policy.sample`` does, without its prefix cache);
-    ``ground_truth``: ``t * noise + (1 - t) * trajectory`` at every step (``trajectory`` normalised and
-    padded, as :func:`normalised_targets` returns it); ``noise``: ``noise_trajectory`` at every step.
-    With ``model.plan_positions`` the actions' position deltas are the plan's steps (``plan``, ``ground_truth``;
-    ``noise`` has no plan and keeps the sampled ones).
-    ``drop_prefix``: the action expert does not see the prefix (images, environment state, language).
-    Returns unnormalised ``action`` (B, H, action_dim), and ``trajectory`` for ``plan``.
-    """
-    cfg, dev = policy.cfg, _device(policy)
-    if mode not in TRAJECTORY_MODES:
-        raise ValueError(f"mode {mode!r} is not one of {TRAJECTORY_MODES}")
-    if not cfg.has_trajectory_expert and (mode != "plan" or drop_prefix):
-        raise ValueError(NO_EXPERT.format(variant=cfg.variant))
-    if mode == "ground_truth" and trajectory is None:
-        raise ValueError("mode 'ground_truth' needs the normalised trajectory")
-    steps = num_steps or cfg.num_steps
-    b = noise_action.shape[0]
-    drop = torch.ones(b, dtype=torch.bool, device=dev) if drop_prefix else None
-    x_act = noise_action.to(dev, torch.float32)
-    x_traj = noise_trajectory.to(dev, torch.float32) if cfg.has_trajectory_expert else None
-    dt = -1.0 / steps
-    for k in range(steps):
-        tk = 1.0 + k * dt
-        t = torch.full((b,), tk, device=dev)
-        tau = policy.trajectory_time(t)[:, None, None] if cfg.has_trajectory_expert else None
-        if mode == "ground_truth":
-            x_traj = tau * noise_trajectory + (1 - tau) * trajectory
-        elif mode == "noise":
-            x_traj = noise_trajectory
-        v_act, v_traj = policy.velocity(observation, x_act, x_traj, t, drop)
-        x_act = x_act + dt * v_act.float()
-        if mode == "plan" and x_traj is not None:
-            x_traj = x_traj + policy._trajectory_step(t, dt) * v_traj.float()
-    out = {"action": policy._unnorm(C.ACTION, x_act[..., : cfg.action_dim])}
-    if mode != "noise" and x_traj is not None:  # the plan the actions were given (plan_positions executes it)
-        plan = policy.trajectory_out(
-            observation, (x_traj if mode == "plan" else trajectory)[..., : cfg.trajectory_dim]
-        )
-        out["action"] = policy.executed_action(observation, out["action"], plan)
-        if mode == "plan":
-            out["trajectory"] = plan
-    return out
 
 
 # ----- per-sample figures -------------------------------------------------------------------------------

@@ -282,11 +282,11 @@ def evaluate_checkpoint(
 
 def check_plan(plan: str, mcfg: Any, task: str) -> None:
     """A plan the checkpoint and task can take (``EvalConfig.plan``), checked before anything runs."""
-    from traj2action.eval.plans import NO_EXPERT, PLANS
+    from traj2action.eval.plans import NO_EXPERT
     from traj2action.sim import get_task
 
-    if plan not in PLANS:
-        raise ValueError(f"unknown plan {plan!r}; plans: {', '.join(PLANS)}")
+    if plan not in C.PLANS:
+        raise ValueError(f"unknown plan {plan!r}; plans: {', '.join(C.PLANS)}")
     if plan != "own" and not mcfg.has_trajectory_expert:
         raise ValueError(f"--plan {plan}: " + NO_EXPERT.format(variant=mcfg.variant))
     if plan == "oracle":

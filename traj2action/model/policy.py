@@ -500,17 +500,17 @@ class Traj2ActionPolicy(nn.Module):
         """(B, L, 3) world-frame points -> the trajectory tokens' normalised units: mean-std in the world
         frame, or with ``cfg.trajectory_frame == "endpoint"`` the points less the current endpoint (the raw
         ``observation.trajectory_state``) over the trajectory std."""
-        mean, std = self._stat(C.TRAJECTORY, points.device)
         if self.cfg.trajectory_frame == "world":
-            return (points.float() - mean) / std
+            return self._norm(C.TRAJECTORY, points)
+        _, std = self._stat(C.TRAJECTORY, points.device)
         start = _vector(observation, C.TRAJECTORY_STATE, 3, points.shape[0], points.device)
         return (points.float() - start[:, None]) / std
 
     def trajectory_out(self, observation: Mapping, x: Tensor) -> Tensor:
         """(B, L, 3) normalised trajectory tokens -> world-frame points (the inverse of :meth:`trajectory_in`)."""
-        mean, std = self._stat(C.TRAJECTORY, x.device)
         if self.cfg.trajectory_frame == "world":
-            return x.float() * std + mean
+            return self._unnorm(C.TRAJECTORY, x)
+        _, std = self._stat(C.TRAJECTORY, x.device)
         start = _vector(observation, C.TRAJECTORY_STATE, 3, x.shape[0], x.device)
         return x.float() * std + start[:, None]
 
