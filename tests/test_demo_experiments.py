@@ -6,13 +6,15 @@ import json
 import pytest
 
 from traj2action.errors import RunError
+from traj2action.experiments.demo import SCALES as DEMO_SCALES
+from traj2action.experiments.pipeline import PLAN_EXECUTED_OVERRIDES
 from traj2action.experiments.runner import run_suite, update_results_md
 from traj2action.experiments.suites import SCALES, SUITES, blue_tray_configs, suite_runs
 
 
 def test_suite_definitions():
     main = [s for s in suite_runs("main", "cpu") if s.seed == 0]
-    assert len(main) == 18 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
+    assert len(main) == 22 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
     assert [s.preset for s in main].count("sim") == 2  # the image-based PWB pair
     for task in ("pwb", "srp"):
         for preset in ("sim-state", "sim"):  # the image pair is its own comparison, on its own data
@@ -20,6 +22,13 @@ def test_suite_definitions():
             assert len(robot) <= 1  # every variant of a task trains on the same robot data
     pwb = {s.name: s for s in main if s.eval_task == "pwb" and s.preset == "sim-state"}
     assert pwb["pwb_baseline"].robot[0].episodes == 5 and pwb["pwb_traj_human"].human[0].episodes == 120
+    for task in ("pwb", "ptt", "srp", "spc"):  # the plan-executed study: the with-human run plus its settings
+        paper, plan = (next(s for s in main if s.name == f"{task}_{n}") for n in ("traj_human", "traj_plan"))
+        assert plan.overrides == (*paper.overrides, *PLAN_EXECUTED_OVERRIDES)
+        assert (
+            dataclasses.replace(plan, name=paper.name, label=paper.label, overrides=paper.overrides) == paper
+        )
+    assert set(DEMO_SCALES["default"].traj_overrides) < set(PLAN_EXECUTED_OVERRIDES)  # the demo's setting
     fps = suite_runs("fps", "cpu")  # one seed: not a suite the issue asks seeds of
     assert {dict(s.tags)["human_fps"] for s in fps} == {30, 15, 10} and len(fps) == 9
     zs = [s for s in suite_runs("zero-shot", "cpu") if s.seed == 0]
@@ -128,6 +137,19 @@ def test_a_shared_run_is_trained_once_in_mains_folder(tmp_path):
     assert (run / "run.json").stat().st_mtime_ns == stamp  # main found it finished: not retrained
     assert again["rows"][0]["score"] == first["rows"][0]["score"]
     assert first["rows"][0]["human_demos"] == 0 and first["rows"][0]["label"] == "human_0"
+
+
+def test_mains_plan_executed_row_evaluates_its_checkpoint_moving_along_the_plan(tmp_path):
+    out = tmp_path / "out"
+    result = run_suite("main", out, "tiny", only=["pwb_traj_plan"], progress=False)
+    (row,) = result["rows"]
+    assert row["label"] == "traj_expert_plan_executed" and row["variant"] == "traj2action"
+    assert (
+        "model.plan_positions=true" in row["command"] and "model.trajectory_frame=endpoint" in row["command"]
+    )
+    report = json.loads((out / "main" / "runs" / "pwb_traj_plan" / "eval_pwb" / "report.json").read_text())
+    assert report["config"]["plan_positions"] is True  # the checkpoint's setting, recorded as executed
+    assert run_suite("main", out, "tiny", only=["pwb_traj_plan"], progress=False)["rows"] == result["rows"]
 
 
 def test_results_md_sections_are_replaced_not_duplicated(tmp_path):

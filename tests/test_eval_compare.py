@@ -12,7 +12,16 @@ from traj2action.eval.evaluate import summary_of
 
 
 def _report(
-    tmp_path, name, successes, task="pwb", split="eval", configs=None, waypoints=None, metric=None, plan=None
+    tmp_path,
+    name,
+    successes,
+    task="pwb",
+    split="eval",
+    configs=None,
+    waypoints=None,
+    metric=None,
+    plan=None,
+    plan_positions=None,
 ):
     """A report.json as ``evaluate_checkpoint`` writes it (the fields a comparison reads)."""
     configs = list(range(len(successes))) if configs is None else configs
@@ -25,7 +34,11 @@ def _report(
         "checkpoint": f"runs/{name}",
         "task": task,
         "variant": name,
-        "config": {"split": split, **({"plan": plan} if plan else {})},
+        "config": {
+            "split": split,
+            **({"plan": plan} if plan else {}),
+            **({} if plan_positions is None else {"plan_positions": plan_positions}),
+        },
         "summary": summary_of(rows, metric),
         "trials": rows,
     }
@@ -70,6 +83,10 @@ def test_a_report_of_another_plan_says_so_in_its_row(tmp_path):
     assert [r["plan"] for r in result["rows"]] == ["own", "oracle"]
     table = format_comparison(result)
     assert "| oracle, oracle plan | 75.0 [" in table and "| own | 25.0 [" in table
+    executed = _report(tmp_path, "pp", [1, 1, 0, 0], plan="oracle", plan_positions=True)
+    quiet = _report(tmp_path, "quiet", [1, 1, 0, 0], plan_positions=False)
+    table = format_comparison(compare_reports([own, executed, quiet]))
+    assert "| pp, oracle plan, plan executed | 50.0 [" in table and "| quiet | 50.0 [" in table
 
 
 def test_task_progress_is_paired_over_the_fraction_of_waypoints(tmp_path):

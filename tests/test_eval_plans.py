@@ -102,7 +102,7 @@ def test_eval_with_the_oracle_plan_records_it_and_refuses_what_it_cannot_do(tmp_
     report = evaluate_checkpoint(ckpt, "pwb", tmp_path / "oracle", cfg, progress=False)
     saved = json.loads((tmp_path / "oracle" / "report.json").read_text())
     assert saved["config"]["plan"] == "oracle" and report["summary"]["trials"] == 1
-    assert saved["config"]["plan_positions"] is None  # the checkpoint's own setting
+    assert saved["config"]["plan_positions"] is False  # the checkpoint's own setting, as used
     args = ["eval", "--checkpoint", str(ckpt), "--task", "pwb", "--trials", "1", "--max-steps", "4"]
     assert (
         main([*args, "--plan-positions", "--videos", "0", "--out", str(tmp_path / "pp"), "--no-progress"])

@@ -96,6 +96,9 @@ def compare_reports(paths: Sequence[str | Path]) -> dict[str, Any]:
             "checkpoint": r.get("checkpoint"),
             "variant": r.get("variant"),
             "plan": (r.get("config") or {}).get("plan", "own"),  # what the action expert acted on
+            "plan_positions": bool(
+                (r.get("config") or {}).get("plan_positions")
+            ),  # ... and if it was executed
             "score": s["score"],
             "score_ci95": s["score_ci95"],
             "failures": s.get("failures"),
@@ -127,6 +130,7 @@ def format_comparison(result: Mapping[str, Any]) -> str:
     for r in result["rows"]:
         lo, hi = r["score_ci95"]
         variant = str(r["variant"]) + ("" if r.get("plan", "own") == "own" else f", {r['plan']} plan")
+        variant += ", plan executed" if r.get("plan_positions") else ""
         cells = [r["report"], variant, f"{pct(r['score'])} [{pct(lo)}, {pct(hi)}]"]
         p = r.get("paired")
         if p is None:

@@ -55,7 +55,8 @@ class EvalConfig:
     # (pure-noise trajectory tokens) or "oracle" (the robot operator's path from the scene as it is; one-pick
     # simulated tasks). Only variants with a trajectory expert take "noise" or "oracle".
     plan: str = "own"
-    # Execute the plan's positions (model.plan_positions) or not; None: as the checkpoint says.
+    # Execute the plan's positions (model.plan_positions) or not; None: as the checkpoint says (the report
+    # records the setting used).
     plan_positions: bool | None = None
 
 
@@ -238,6 +239,7 @@ def evaluate_checkpoint(
     if cfg.plan_positions is not None:  # an inference-only field: the weights do not depend on it
         policy.cfg = dataclasses.replace(policy.cfg, plan_positions=cfg.plan_positions).validate()
     mcfg = policy.cfg
+    cfg = dataclasses.replace(cfg, plan_positions=mcfg.plan_positions)  # the report says what was executed
     check_plan(cfg.plan, mcfg, task)
     if (
         cfg.control_hz is None

@@ -20,7 +20,16 @@ from typing import Any
 
 from traj2action.config import frozen
 
-from .pipeline import DataSpec, RunSpec, Scale, ensure_dataset, ensure_evaluated, ensure_trained, result_row
+from .pipeline import (
+    PLAN_AHEAD_ENDPOINT,
+    DataSpec,
+    RunSpec,
+    Scale,
+    ensure_dataset,
+    ensure_evaluated,
+    ensure_trained,
+    result_row,
+)
 
 
 @frozen
@@ -41,10 +50,8 @@ SCALES = {
         image_size=96,
         # One torch thread: on this shared 2-core machine it trains >10x faster than two (docs/training.md).
         overrides=("save_every=500", "schedule.decay_steps=1500", "torch_threads=1", "compile=true"),
-        # Studies beyond the paper, chosen on validation (docs/results.md, thirteenth session): the plan runs
-        # ahead of the actions in flow time (46 vs 36), in the environment state's endpoint frame (its
-        # executed plan 86 vs 78).
-        traj_overrides=("model.trajectory_time_lead=0.5", "model.trajectory_frame=endpoint"),
+        # Plan ahead in flow time (validation 46 vs 36) and in the endpoint frame (executed plan 86 vs 78).
+        traj_overrides=PLAN_AHEAD_ENDPOINT,
     ),
     "tiny": DemoScale(
         robot_demos=2,

@@ -62,6 +62,14 @@ class DataSpec:
         )
 
 
+# Studies beyond the paper, chosen on PWB's validation configurations (docs/results.md, thirteenth session):
+# the plan runs ahead of the actions in flow time and lives in the environment state's endpoint frame.
+PLAN_AHEAD_ENDPOINT = ("model.trajectory_time_lead=0.5", "model.trajectory_frame=endpoint")
+# ... and the policy moves along its own plan's points (model.plan_positions, inference only): the setting
+# in which the trajectory expert beats naive co-training at PWB's scarce-robot scale.
+PLAN_EXECUTED_OVERRIDES = (*PLAN_AHEAD_ENDPOINT, "model.plan_positions=true")
+
+
 @frozen
 class RunSpec:
     """One training run and its evaluation."""
@@ -197,7 +205,7 @@ def ensure_evaluated(
     if report_path.is_file():
         report = json.loads(report_path.read_text())
         # Fields left to evaluate_checkpoint (None) match what it filled in.
-        filled = ("max_steps", "control_hz")
+        filled = ("max_steps", "control_hz", "plan_positions")
         wanted = {k: v for k, v in dataclasses.asdict(cfg).items() if not (k in filled and v is None)}
         saved = report.get("config", {})
         if all(_same(saved.get(k), v) for k, v in wanted.items()):

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from traj2action.config import frozen
 from traj2action.constants import TASKS
 
-from .pipeline import DataSpec, RunSpec, Scale
+from .pipeline import PLAN_EXECUTED_OVERRIDES, DataSpec, RunSpec, Scale
 
 
 @frozen
@@ -124,8 +124,8 @@ def _run(scale: SuiteScale, name: str, label: str, variant: str, task: str, robo
 
 
 def suite_main(scale: SuiteScale) -> list[RunSpec]:
-    """Baseline / +trajectory expert (robot only) / +trajectory expert + human / naive co-training, per task,
-    the same robot data for every variant."""
+    """Baseline / +trajectory expert (robot only) / +trajectory expert + human / naive co-training / the
+    plan-executed study, per task, the same robot data for every variant."""
     runs = []
     for task in TASKS:
         s = for_task(scale, task)
@@ -136,6 +136,18 @@ def suite_main(scale: SuiteScale) -> list[RunSpec]:
             _run(s, f"{task}_traj_robot", "traj_expert_robot_only", "traj2action", task, robot),
             _run(s, f"{task}_traj_human", "traj_expert_with_human", "traj2action", task, robot, human),
             _run(s, f"{task}_naive", "naive_cotrain", "naive_cotrain", task, robot, human),
+            # Beyond the paper (pipeline.PLAN_EXECUTED_OVERRIDES): the with-human run, its plan ahead and in the
+            # endpoint frame, executed by position.
+            _run(
+                s,
+                f"{task}_traj_plan",
+                "traj_expert_plan_executed",
+                "traj2action",
+                task,
+                robot,
+                human,
+                overrides=PLAN_EXECUTED_OVERRIDES,
+            ),
         ]
     # Images (the paper's setting) on PWB only: this CPU trains the image preset ~5x slower (docs/results.md).
     robot = [_data("pwb", "robot", scale.robot_demos, scale)]
