@@ -7,7 +7,7 @@ import pytest
 
 from traj2action.errors import RunError
 from traj2action.experiments.demo import SCALES as DEMO_SCALES
-from traj2action.experiments.pipeline import PLAN_EXECUTED_OVERRIDES
+from traj2action.experiments.pipeline import PLAN_EXECUTED_OVERRIDES, run_sim_version
 from traj2action.experiments.runner import run_suite, update_results_md
 from traj2action.experiments.suites import SCALES, SUITES, blue_tray_configs, suite_runs
 
@@ -234,6 +234,29 @@ def test_a_change_to_the_hand_retires_the_rows_of_runs_on_human_data_only(tmp_pa
     rows[1]["sim_version"] = f"{SIM_VERSIONS['robot']}+{SIM_VERSIONS['human']}"
     record.write_text(json.dumps({"rows": rows}))
     assert list(recorded_rows(record, list(specs.values()))) == ["zs_baseline", "zs_traj_human"]
+
+
+def test_a_row_recorded_before_a_spec_field_existed_still_counts_and_a_changed_one_does_not(tmp_path):
+    """Fields are added with defaults that keep the command and data (``DataSpec.reach``, ``after_success``):
+    a row recorded without them describes the same run; one whose field differs from the default does not."""
+    from traj2action.experiments.runner import recorded_rows
+    from traj2action.experiments.suites import suite_runs
+
+    specs = {s.name: s for s in suite_runs("main", "tiny") if s.name in ("pwb_baseline", "pwb_traj_human")}
+    rows = []
+    for s in specs.values():
+        spec = json.loads(json.dumps(dataclasses.asdict(s)))
+        for d in (*spec["robot"], *spec["human"]):
+            del d["after_success"], d["reach"]
+        del spec["shared_with"]
+        rows.append({"run": s.name, "spec": spec, "sim_version": run_sim_version(s)})
+    record = tmp_path / "main.json"
+    record.write_text(json.dumps({"rows": rows}))
+    assert list(recorded_rows(record, list(specs.values()))) == ["pwb_baseline", "pwb_traj_human"]
+    rows[1]["spec"]["human"][0]["reach"] = "direct"  # recorded on other data: retired
+    rows[0]["spec"]["tags"] = [["seed", 0]]
+    record.write_text(json.dumps({"rows": rows}))
+    assert list(recorded_rows(record, list(specs.values()))) == []
 
 
 def _stamps(root):

@@ -21,7 +21,15 @@ from traj2action.errors import RunError
 from traj2action.files import read_json_object, write_json_atomic
 from traj2action.parallel import EngineConfig, run_jobs
 
-from .pipeline import RunSpec, ensure_dataset, ensure_evaluated, ensure_trained, result_row, run_sim_version
+from .pipeline import (
+    DataSpec,
+    RunSpec,
+    ensure_dataset,
+    ensure_evaluated,
+    ensure_trained,
+    result_row,
+    run_sim_version,
+)
 from .suites import SCALES, suite_runs
 
 # The paper's reported figures (real-robot results and settings), shipped with the package so that a
@@ -347,10 +355,24 @@ def recorded_rows(path: Path, specs: list[RunSpec]) -> dict[str, dict[str, Any]]
     version = {s.name: run_sim_version(s) for s in specs}
     kept = {}
     for r in rows:
-        run = r.get("run")
-        if run in current and r.get("sim_version") == version[run] and current[run] == r.get("spec"):
+        run, spec = r.get("run"), r.get("spec")
+        same_version = run in current and r.get("sim_version") == version[run]
+        if same_version and isinstance(spec, dict) and current[run] == _with_defaults(spec, RunSpec):
             kept[run] = r
     return kept
+
+
+def _with_defaults(recorded: dict[str, Any], cls: type) -> dict[str, Any]:
+    """A recorded spec (a ``cls`` as JSON) with the fields added since it was recorded at their defaults,
+    which keep a run's command and data as they were (e.g. ``DataSpec.reach``, ``after_success``)."""
+    out = dict(recorded)
+    for f in dataclasses.fields(cls):
+        if f.name not in out and f.default is not dataclasses.MISSING:
+            out[f.name] = json.loads(json.dumps(f.default))
+    for key in ("robot", "human"):
+        if cls is RunSpec and isinstance(out.get(key), list):
+            out[key] = [_with_defaults(d, DataSpec) if isinstance(d, dict) else d for d in out[key]]
+    return out
 
 
 def run_cell(suite: str, spec: RunSpec, out: Path, paper: dict, progress: bool = False) -> dict[str, Any]:
