@@ -252,7 +252,9 @@ def test_a_row_recorded_before_a_spec_field_existed_still_counts_and_a_changed_o
         rows.append({"run": s.name, "spec": spec, "sim_version": run_sim_version(s)})
     record = tmp_path / "main.json"
     record.write_text(json.dumps({"rows": rows}))
-    assert list(recorded_rows(record, list(specs.values()))) == ["pwb_baseline", "pwb_traj_human"]
+    kept = recorded_rows(record, list(specs.values()))
+    assert list(kept) == ["pwb_baseline", "pwb_traj_human"]
+    assert kept["pwb_baseline"]["spec"]["robot"][0]["reach"] == "hover"  # filled: cells compare robot data
     rows[1]["spec"]["human"][0]["reach"] = "direct"  # recorded on other data: retired
     rows[0]["spec"]["tags"] = [["seed", 0]]
     record.write_text(json.dumps({"rows": rows}))

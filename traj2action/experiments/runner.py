@@ -345,7 +345,8 @@ def scale_summary(specs: list[RunSpec]) -> str:
 
 def recorded_rows(path: Path, specs: list[RunSpec]) -> dict[str, dict[str, Any]]:
     """The rows of the record at ``path`` that still describe one of ``specs``, by run name: same spec and
-    same simulation version (a changed suite or simulation retires a row instead of mixing it in)."""
+    same simulation version (a changed suite or simulation retires a row instead of mixing it in), each with
+    its spec as the suite's now."""
     if not Path(path).is_file():
         return {}
     rows = read_json_object(path, "results record", RunError).get("rows")
@@ -356,9 +357,10 @@ def recorded_rows(path: Path, specs: list[RunSpec]) -> dict[str, dict[str, Any]]
     kept = {}
     for r in rows:
         run, spec = r.get("run"), r.get("spec")
-        same_version = run in current and r.get("sim_version") == version[run]
-        if same_version and isinstance(spec, dict) and current[run] == _with_defaults(spec, RunSpec):
-            kept[run] = r
+        if run not in current or r.get("sim_version") != version[run] or not isinstance(spec, dict):
+            continue
+        if current[run] == _with_defaults(spec, RunSpec):
+            kept[run] = {**r, "spec": current[run]}  # as the suite writes it now (cells compare specs)
     return kept
 
 
