@@ -385,12 +385,14 @@ def test_seeds_are_pooled_over_their_trials_and_a_one_seed_cell_keeps_its_paired
     from traj2action.eval.metrics import t_interval, wilson_interval
     from traj2action.experiments.runner import cell_table, compared_cells
 
-    def row(run, label, variant, seed, per_trial, preset="sim-state"):
+    def row(run, label, variant, seed, per_trial, preset="sim-state", human=()):
         spec = {"name": run, "preset": preset, "variant": variant, "robot": [{"episodes": 5}], "seed": seed}
+        spec["human"] = list(human)
         spec["tags"] = [["seed", seed]]  # a seed tag (the fidelity suite's) does not split a cell
         score = sum(per_trial) / len(per_trial)
         base = {"task": "pwb", "metric": "success_rate", "spec": spec, "score": score, "ci95": [0, 1]}
         base["trials"] = len(per_trial)
+        base["human_demos"] = sum(d["episodes"] for d in human)
         return {**base, "run": run, "label": label, "variant": variant, "seed": seed, "per_trial": per_trial}
 
     rows = [
@@ -403,9 +405,14 @@ def test_seeds_are_pooled_over_their_trials_and_a_one_seed_cell_keeps_its_paired
         row("img_t_s1", "traj", "traj2action", 1, [True] * 4, preset="sim"),
         # one seed and no baseline: not shown
         row("single", "single", "traj2action", 0, [True], preset="sim-fast"),
-        row("naive", "naive", "naive_cotrain", 0, [False, False, True, True]),  # one seed beside a baseline
+        row("naive", "naive", "naive_cotrain", 0, [False, False, True, True], human=[{"episodes": 9}]),
+        # a trajectory expert on naive's human data is also paired with naive; on other human data it is not
+        row("th", "th", "traj2action", 0, [True, True, False, True], human=[{"episodes": 9}]),
+        row("th_other", "th_other", "traj2action", 0, [True] * 4, human=[{"episodes": 3}]),
     ]
-    b, t, img, naive = compared_cells(rows)
+    b, t, img, naive, th, th_other = compared_cells(rows)
+    assert th["vs_naive"]["diff"] == 0.25 and th["vs_naive"]["per_seed"] == [0.25]
+    assert th_other["vs_naive"] is None and t["vs_naive"] is None and naive["vs_naive"] is None
     assert b["score"] == 0.5 and b["trials"] == 8 and b["seed_scores"] == [0.75, 0.25]
     assert b["seed_spread"] == 0.5 and tuple(b["ci95"]) == wilson_interval(4, 8)
     assert b["vs_baseline"] is None and img["vs_baseline"] is None and img["runs"] == ["img_t", "img_t_s1"]
@@ -417,6 +424,7 @@ def test_seeds_are_pooled_over_their_trials_and_a_one_seed_cell_keeps_its_paired
     assert tuple(naive["vs_baseline"]["ci95"]) == t_interval([-1.0, -1.0, 0.0, 1.0], lo=-1.0, hi=1.0)
     table = cell_table([b, t, naive])
     assert "75 / 25" in table and "+12.5 [" in table and "+25 / +0" in table and "-25.0 [" in table
+    assert "vs naive co-training, paired" in table and "| +25.0 [" in cell_table([th])
 
 
 def test_a_suite_on_ray_equals_the_serial_run(tmp_path):

@@ -150,7 +150,9 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Every cell of the rows (``seedless``: one run but for its training seed), in the rows' order: the
     score over all its seeds' trials with its 95% interval, each seed's score, the seed spread (max - min),
     and the paired difference to the baseline trained on the same robot data, task and preset
-    (``vs_baseline``). A cell of one seed, or of rows without per-trial outcomes, keeps its row's score."""
+    (``vs_baseline``) and, for a trajectory expert with human data, to naive co-training on the same robot
+    and human data (``vs_naive``). A cell of one seed, or of rows without per-trial outcomes, keeps its
+    row's score."""
     from traj2action.eval.metrics import NUM_WAYPOINTS, summarise
 
     groups: dict[str, list[dict[str, Any]]] = {}
@@ -162,7 +164,11 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         keep = ("preset", "robot", "eval_task", "eval_split", "eval_configs", "steps", "trials")
         return json.dumps([rs[0]["task"], *(spec.get(k) for k in keep)], default=str)
 
+    def data_cell(rs: list[dict[str, Any]]) -> str:
+        return robot_cell(rs) + json.dumps((rs[0].get("spec") or {}).get("human"), default=str)
+
     baselines = {robot_cell(rs): rs for rs in groups.values() if rs[0]["variant"] == "baseline"}
+    naives = {data_cell(rs): rs for rs in groups.values() if rs[0]["variant"] == "naive_cotrain"}
     out = []
     for rs in groups.values():
         scores = [r["score"] for r in rs]
@@ -176,10 +182,12 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 metric, [v >= NUM_WAYPOINTS if metric == "task_progress" else v for v in outcomes], waypoints
             )
             score, ci, trials = s["score"], s["score_ci95"], s["trials"]
-        baseline = baselines.get(robot_cell(rs))
-        paired = None
-        if baseline is not None and baseline is not rs and all(r.get("per_trial") for r in (*rs, *baseline)):
-            paired = paired_difference(rs, baseline)
+
+        paired = _against(rs, baselines.get(robot_cell(rs)))
+        # The paper's other comparison: a trajectory expert with human data against naive co-training on
+        # the same robot and human demos.
+        with_human = rs[0]["variant"] == "traj2action" and rs[0].get("human_demos")
+        vs_naive = _against(rs, naives.get(data_cell(rs))) if with_human else None
         out.append(
             {
                 "label": rs[0]["label"],
@@ -196,10 +204,18 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "ci95": ci,
                 "trials": trials,
                 "vs_baseline": paired,
+                "vs_naive": vs_naive,
                 "pooled": pooled,
             }
         )
     return out
+
+
+def _against(rows: list[dict[str, Any]], other: list[dict[str, Any]] | None) -> dict[str, Any] | None:
+    """``paired_difference`` of one cell's rows against another cell's, None where there is nothing to pair."""
+    if other is None or other is rows or not all(r.get("per_trial") for r in (*rows, *other)):
+        return None
+    return paired_difference(rows, other)
 
 
 def compared_cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -210,11 +226,18 @@ def compared_cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def cell_table(shown: list[dict[str, Any]]) -> str:
     head = ["run", "variant", "task", "seeds", "per seed", "over seeds (95% CI)", "trials", "seed spread"]
-    head += ["vs baseline, paired (95% CI)", "per seed"]
+    head += ["vs baseline, paired (95% CI)", "per seed", "vs naive co-training, paired", "per seed"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def diff(d: dict[str, Any] | None) -> list[str]:
+        if d is None:
+            return ["", ""]
+        lo, hi = d["ci95"]
+        per_seed = " / ".join(f"{100 * v:+.0f}" for v in d["per_seed"])
+        return [f"{100 * d['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]", per_seed]
+
     for p in shown:
         lo, hi = p["ci95"]
-        d = p.get("vs_baseline")
         cells = [
             p["runs"][0],
             p["variant"],
@@ -224,10 +247,8 @@ def cell_table(shown: list[dict[str, Any]]) -> str:
             f"{100 * p['score']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]",
             str(p["trials"]),
             f"{100 * p['seed_spread']:.0f}",
-            ""
-            if d is None
-            else f"{100 * d['diff']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]",
-            "" if d is None else " / ".join(f"{100 * v:+.0f}" for v in d["per_seed"]),
+            *diff(p.get("vs_baseline")),
+            *diff(p.get("vs_naive")),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -457,7 +478,9 @@ def run_suite(
             "\n\nCells: one run but for its training seed, its seeds pooled over their trials (same data, one "
             "training seed each). `vs baseline`: the score minus that of the baseline on the same robot data, "
             "paired by seed and evaluation configuration, with a Student-t interval over the configurations "
-            "(for a one-seed cell, that seed's configurations):\n\n" + cell_table(shown)
+            "(for a one-seed cell, that seed's configurations); `vs naive co-training` likewise, for a "
+            "trajectory expert with human data against naive co-training on the same robot and human "
+            "data:\n\n" + cell_table(shown)
         )
     (out / "table.md").write_text(table + "\n")
     plot_suite(out / "plot.png", suite, rows)
