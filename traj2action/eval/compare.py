@@ -90,15 +90,13 @@ def compare_reports(paths: Sequence[str | Path]) -> dict[str, Any]:
     base = report_scores(ref)
     rows = []
     for r in reports:
-        s = r["summary"]
+        s, config = r["summary"], r.get("config") or {}
         row = {
             "report": r["path"],
             "checkpoint": r.get("checkpoint"),
             "variant": r.get("variant"),
-            "plan": (r.get("config") or {}).get("plan", "own"),  # what the action expert acted on
-            "plan_positions": bool(
-                (r.get("config") or {}).get("plan_positions")
-            ),  # ... and if it was executed
+            "plan": config.get("plan", "own"),  # what the action expert acted on
+            "plan_positions": bool(config.get("plan_positions")),  # and whether its positions were executed
             "score": s["score"],
             "score_ci95": s["score_ci95"],
             "failures": s.get("failures"),
