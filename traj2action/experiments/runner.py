@@ -392,9 +392,9 @@ def _with_defaults(recorded: dict[str, Any], cls: type) -> dict[str, Any]:
     for f in dataclasses.fields(cls):
         if f.name not in out and f.default is not dataclasses.MISSING:
             out[f.name] = json.loads(json.dumps(f.default))
-    for key in ("robot", "human"):
-        if cls is RunSpec and isinstance(out.get(key), list):
-            out[key] = [_with_defaults(d, DataSpec) if isinstance(d, dict) else d for d in out[key]]
+    if cls is RunSpec:  # its datasets are DataSpecs
+        for key in ("robot", "human"):
+            out[key] = [_with_defaults(d, DataSpec) if isinstance(d, dict) else d for d in out.get(key) or ()]
     return out
 
 
