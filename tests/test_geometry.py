@@ -52,3 +52,18 @@ def test_quat_hemisphere_keeps_the_rotation_and_picks_the_sign():
     out = g.quat_hemisphere(q, ref)
     assert np.allclose(out[0], -q[0]) and np.allclose(out[1], q[1]) and np.allclose(out[2], q[2])
     assert np.allclose(g.quat_to_matrix(out), g.quat_to_matrix(q))
+
+
+def test_quat_swing_drops_the_turn_about_the_body_axis_and_keeps_the_tilt(quats):
+    turn = g.axis_angle_to_quat(np.array([0.0, 0.0, 1.0])[None] * np.linspace(-3, 3, 64)[:, None])
+    swing = g.quat_swing(quats)
+    np.testing.assert_allclose(g.quat_swing(g.quat_multiply(quats, turn)), swing, atol=1e-9)
+    # the body axis points where it did: the swing is the tilt, and has no turn of its own
+    np.testing.assert_allclose(g.quat_to_matrix(swing)[:, :, 2], g.quat_to_matrix(quats)[:, :, 2], atol=1e-9)
+    assert np.all(swing[:, 3] >= 0) and np.allclose(swing[:, 2], 0.0, atol=1e-9)
+    # golden: an upright body turned about z has no tilt; one tipped 30 degrees about x keeps it
+    np.testing.assert_allclose(g.quat_swing(turn[5]), [0, 0, 0, 1], atol=1e-12)
+    tip = g.axis_angle_to_quat(np.array([np.pi / 6, 0, 0]))
+    np.testing.assert_allclose(g.quat_swing(g.quat_multiply(tip, turn[9])), tip, atol=1e-12)
+    # half over (no defined turn): the swing is the rotation itself
+    np.testing.assert_allclose(g.quat_swing(np.array([1.0, 0, 0, 0])), [1.0, 0, 0, 0], atol=1e-12)

@@ -168,3 +168,28 @@ def test_validation_split_is_fixed_and_disjoint_from_evaluation(task):
     assert not {c.poses for c in val} & {c.poses for c in ev}
     with pytest.raises(ValueError, match="unknown configuration split 'test'"):
         eval_configs(task, "test")
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_environment_state_reports_of_a_round_body_only_what_can_be_seen(task):
+    """A sphere's orientation and a round body's turn about its axis are drawn at random for every layout
+    and cannot be observed: reported, they let a state policy tell its training layouts apart."""
+    env = make_env(task, image_size=16, render=False)
+    env.reset(options={"config_index": 0})
+    names = env.task.bodies
+    shapes = env.task.round_bodies
+    assert set(shapes) <= set(names) and set(shapes.values()) <= {"sphere", "axis"}
+    state = env.environment_state(env.observe(render=False)[STATE][:3]).reshape(len(names), 7)
+    turned = []
+    for i, n in enumerate(names):
+        quat = state[i, 3:]
+        if shapes.get(n) is not None:  # upright at reset: nothing of the layout's random turn shows
+            np.testing.assert_allclose(quat, [0, 0, 0, 1], atol=1e-5)
+        else:
+            turned.append(n)
+            np.testing.assert_allclose(quat, env.body_quat(n), atol=1e-6)
+    assert {"pwb": [], "ptt": ["tray_yellow", "tray_blue"], "srp": [], "spc": []}[task] == turned
+    tilt = np.array([np.sin(0.3), 0.0, 0.0, np.cos(0.3)])  # 34 degrees about x
+    assert env.task.observed_quat(names[0], tilt)[3] == pytest.approx(
+        1.0 if shapes[names[0]] == "sphere" else np.cos(0.3)
+    )

@@ -122,6 +122,22 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
     return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
 
 
+def quat_swing(q: np.ndarray) -> np.ndarray:
+    """(..., 4) xyzw: the part of ``q`` that tilts the body's z axis, its turn about that axis removed.
+
+    ``q = swing * twist`` with ``twist`` a rotation about the body's own z axis; the swing (w >= 0) is the
+    same for every turn of a body about its axis, so it is the orientation one can observe of a body that is
+    round about it (a bottle, a cup). A body turned half over has no defined twist; its swing is then ``q``.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    twist = np.zeros_like(q)
+    twist[..., 2:] = q[..., 2:]
+    norm = np.linalg.norm(twist, axis=-1, keepdims=True)
+    twist = np.where(norm > 1e-9, twist / np.maximum(norm, 1e-12), [0.0, 0.0, 0.0, 1.0])
+    swing = quat_multiply(q, quat_conjugate(twist))
+    return np.where(swing[..., 3:] < 0, -swing, swing)
+
+
 def pose_delta(pos0: np.ndarray, quat0: np.ndarray, pos1: np.ndarray, quat1: np.ndarray) -> np.ndarray:
     """The 6-D action part between two poses: (dpos (3), world-frame axis-angle of q1 * q0^-1 (3))."""
     dpos = np.asarray(pos1, dtype=np.float64) - np.asarray(pos0, dtype=np.float64)

@@ -49,8 +49,10 @@ COLLECTION_META = "meta/sim_collection.json"  # the settings and seeds used, for
 # closes each period's pose error; 3: the state quaternion keeps the sign of
 # constants.STATE_QUAT_REFERENCE's hemisphere; 4: environment-state positions are relative to the endpoint;
 # 5: human episodes record the environment state too; human 6: the hand takes hold where a hand grips,
-# ``Pick.human_grasp``; human 7: PWB's and PTT's hands grip with thumb and index opposed, ``OPPOSED_PINCH``).
-SIM_VERSIONS = {"robot": 5, "human": 7}
+# ``Pick.human_grasp``; human 7: PWB's and PTT's hands grip with thumb and index opposed, ``OPPOSED_PINCH``;
+# robot 6, human 8: the environment state reports of a round body's orientation only its tilt,
+# ``Task.observed_quat``).
+SIM_VERSIONS = {"robot": 6, "human": 8}
 
 
 def sim_version(embodiments: Iterable[str]) -> int | str:

@@ -255,10 +255,14 @@ class SimEnv(gym.Env):
     def environment_state(self, endpoint: np.ndarray) -> np.ndarray:
         """(7 * bodies,) [pos (3) relative to ``endpoint`` (3,), the agent's, quat xyzw (4)] per task body, in
         ``task.bodies`` order. Relative positions are what a state policy must act on; with absolute ones
-        the from-scratch PWB baseline scored 0/50, with relative ones 15/20 (docs/results.md)."""
+        the from-scratch PWB baseline scored 0/50, with relative ones 15/20 (docs/results.md). A round
+        body's quaternion is only what can be observed of it (``Task.observed_quat``)."""
         endpoint = np.asarray(endpoint, np.float64)
         return np.concatenate(
-            [np.concatenate([self.body_pos(n) - endpoint, self.body_quat(n)]) for n in self.task.bodies]
+            [
+                np.concatenate([self.body_pos(n) - endpoint, self.task.observed_quat(n, self.body_quat(n))])
+                for n in self.task.bodies
+            ]
         ).astype(np.float32)
 
     def render_camera(self, camera: str, size: int | None = None) -> np.ndarray:

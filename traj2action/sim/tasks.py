@@ -17,6 +17,7 @@ import numpy as np
 from traj2action.config import frozen
 from traj2action.constants import NUM_EVAL_CONFIGS
 from traj2action.constants import TASKS as TASK_IDS
+from traj2action.geometry import quat_swing
 
 EVAL_SEED = 20250417  # the 50 evaluation configurations of every task derive from this and the task id
 # Two fixed sets of 50 per task: "eval" (the reported numbers) and "val" (held out for choosing scales and
@@ -31,6 +32,7 @@ def _split_rng(split: str, task_id: int) -> np.random.Generator:
 
 
 TRAYS = ("yellow", "blue")
+ROUND_SHAPES = ("sphere", "axis")  # Task.round_bodies
 
 
 @frozen
@@ -106,6 +108,9 @@ class Task(abc.ABC):
     name: str = ""
     free_bodies: ClassVar[dict[str, float]] = {}  # name -> z of the body origin when resting on the table
     fixed_bodies: tuple[str, ...] = ()  # mocap bodies
+    # Bodies round in shape (ROUND_SHAPES): "sphere" or "axis" (round about their own z axis). The
+    # environment state reports of their orientation only what one can observe (``observed_quat``).
+    round_bodies: ClassVar[dict[str, str]] = {}
     max_seconds: float = 15.0
     num_waypoints: int = 0
 
@@ -133,6 +138,22 @@ class Task(abc.ABC):
     def bodies(self) -> tuple[str, ...]:
         """Bodies whose poses make ``observation.environment_state``, in order."""
         return (*self.free_bodies, *self.fixed_bodies)
+
+    def observed_quat(self, name: str, quat: np.ndarray) -> np.ndarray:
+        """(4,) xyzw: the orientation of body ``name`` as the environment state reports it.
+
+        A sphere's orientation cannot be seen and a round body's turn about its axis cannot either (its
+        tilt can); both are drawn at random for every layout, so, reported, they are a key by which a state
+        policy trained on a few demonstrations tells its training layouts apart, and a tomato that turns a
+        few degrees in the gripper, which no demonstration shows, sends it off its plan (docs/results.md,
+        fifteenth session). A sphere reports the identity, a round body its tilt (``quat_swing``).
+        """
+        shape = self.round_bodies.get(name)
+        if shape is None:
+            return np.asarray(quat, dtype=np.float64)
+        if shape == "sphere":
+            return np.array([0.0, 0.0, 0.0, 1.0])
+        return quat_swing(quat)
 
     def waypoints(self, view: SimView, cfg: EpisodeConfig, reached: int) -> int:
         """Waypoints reached so far: the next predicate only counts once every earlier one has fired."""
@@ -177,6 +198,7 @@ OPPOSED_PINCH = 0.014
 class PickWaterBottle(Task):
     name = "pwb"
     free_bodies: ClassVar[dict[str, float]] = {"bottle": 0.0}
+    round_bodies: ClassVar[dict[str, str]] = {"bottle": "axis"}
     max_seconds = 12.0
     lift_height = 0.1
 
@@ -234,6 +256,7 @@ def _tray_xml(color: str) -> str:
 class PickTomatoTray(Task):
     name = "ptt"
     free_bodies: ClassVar[dict[str, float]] = {"tomato": 0.028, "apple": 0.03}
+    round_bodies: ClassVar[dict[str, str]] = {"tomato": "sphere", "apple": "sphere"}
     fixed_bodies = ("tray_yellow", "tray_blue")
     max_seconds = 15.0
     num_triplets = 24
@@ -336,6 +359,8 @@ class StackRingsPillar(Task):
     name = "srp"
     free_bodies: ClassVar[dict[str, float]] = {"ring_yellow": 0.0, "ring_red": 0.0}
     fixed_bodies = ("pillar",)
+    # An octagon's turn shows only modulo 45 degrees, and the demonstrator grasps every ring alike.
+    round_bodies: ClassVar[dict[str, str]] = {"ring_yellow": "axis", "ring_red": "axis", "pillar": "axis"}
     max_seconds = 30.0
     num_waypoints = 8
 
@@ -399,6 +424,7 @@ CUPS = {"cup_a": (0.95, 0.95, 0.92, 1), "cup_b": (0.55, 0.75, 0.95, 1), "cup_c":
 class StackPaperCups(Task):
     name = "spc"
     free_bodies: ClassVar[dict[str, float]] = dict.fromkeys(CUPS, 0.0)
+    round_bodies: ClassVar[dict[str, str]] = dict.fromkeys(CUPS, "axis")
     max_seconds = 30.0
     num_waypoints = 8
 
