@@ -160,6 +160,46 @@ def test_swapping_identical_samples_gives_zero_sensitivity(data):
     assert (s["dv_observation_ms"] > 0).all() and (s["dv_trajectory_ms"] > 0).all()
 
 
+class ReadsOneStatePart(Traj2ActionPolicy):
+    """The tiny policy whose action velocity reads one environment-state slice and nothing else of the
+    observation (the trajectory velocity reads none of it)."""
+
+    def __init__(self, cfg, stats, dims=slice(3, 7)):
+        super().__init__(cfg, stats)
+        self.dims = dims
+
+    def velocity(self, obs, x_act, x_traj, t, drop_prefix=None, has_action=None):
+        env = torch.as_tensor(obs[C.ENVIRONMENT_STATE])[:, self.dims].sum(-1)
+        return 0.5 * x_act + env[:, None, None], None if x_traj is None else 0.3 * x_traj
+
+
+@pytest.mark.parametrize("variant", ["traj2action", "baseline"])
+def test_state_sensitivity_names_the_part_the_actions_read(tmp_path, variant):
+    """A shortcut shows: the action velocity moves with body 0's orientation alone (share 1), with no other
+    part (share 0); the trajectory velocity with none."""
+    bodies = ("tomato", "tray")
+    robot = write_synthetic(
+        tmp_path / "robot", "robot", episodes=2, length=24, image_size=32, environment_state_dim=14, fps=10
+    )
+    cfg = override(TINY, [f"variant={variant}", "environment_state_dim=14"])
+    torch.manual_seed(0)
+    policy = ReadsOneStatePart(cfg, unit_stats(cfg)).eval()
+    rep = dg.diagnose(policy, dg.open_samples([robot], cfg), SMALL, body_names=bodies)
+    ss = rep["environment_state_sensitivity"]
+    assert ss["t"] == 0.5 and [b["body"] for b in ss["bodies"]] == list(bodies)
+    outputs = ["action", "trajectory"] if variant == "traj2action" else ["action"]
+    assert set(ss["whole"]) == set(outputs) and ss["whole"]["action"] > 0
+    shares = {(b["body"], part): b[part]["action"]["share"] for b in ss["bodies"] for part in dg.STATE_PARTS}
+    assert shares.pop(("tomato", "orientation")) == pytest.approx(1.0)
+    assert all(v == 0.0 for v in shares.values())
+    if variant == "traj2action":
+        assert ss["whole"]["trajectory"] == 0.0
+    assert "tomato orientation 100%" in " ".join(rep["summary"]["reading"])
+    # without names (or a count that does not match), bodies are numbered
+    rep = dg.diagnose(policy, dg.open_samples([robot], cfg), SMALL, body_names=("one",))
+    assert [b["body"] for b in rep["environment_state_sensitivity"]["bodies"]] == ["body 0", "body 1"]
+
+
 def test_report_keys_shapes_and_plan_figures(data):
     policy = _policy()
     samples = _samples(data, policy, "held_out", "human")

@@ -34,8 +34,17 @@ the checkpoint was **not** trained on: on training episodes every figure looks b
     without each swap. The action expert follows its plan when ``ratio`` (trajectory / observation) is a
     sizeable fraction of one; ``summary.follows_plan`` reads it at t = 0.5 against ``FOLLOWS_PLAN_RATIO``.
 
+``environment_state_sensitivity`` (robot frames, models that read an environment state; every variant)
+    At the flow time nearest 0.5, the rms change of the action velocity (and of the trajectory velocity)
+    when one body's position or orientation in the environment state is swapped with another sample's,
+    and its ``share`` of the change when the whole environment state is swapped. A shortcut shows as a
+    large share for a part that should not matter: PTT's policies from 20 demos read the tomato's random
+    turn as a key to their training layouts (docs/results.md, fifteenth session). Bodies are named by the
+    checkpoint's task (``Task.bodies``) when it was trained on one.
+
 Variants without a trajectory expert (``baseline``, ``naive_cotrain``) get the action error of plain
-sampling; every other figure is null, and ``null_reasons`` (keyed by the figure's dotted path) says why.
+sampling and the environment-state figures; every other figure is null, and ``null_reasons`` (keyed by
+the figure's dotted path) says why.
 
 ``closed_loop`` (optional, :func:`closed_loop`): success in the simulation with the policy's own plan
 (``plan``) and with pure-noise trajectory tokens (``noise``), through the evaluation's control loop and
@@ -342,6 +351,55 @@ def sensitivity(
     }
 
 
+STATE_PARTS = {"position": slice(0, 3), "orientation": slice(3, C.BODY_POSE_DIM)}  # of a body's 7 dims
+
+
+def state_part_sensitivity(
+    policy, batch: Mapping, t: float, noise_action: Tensor, noise_trajectory: Tensor
+) -> dict[str, Tensor]:
+    """Per sample (B,) mean squares of the change of the action velocity (and the trajectory velocity, with
+    a trajectory expert) at flow time ``t`` when one part of the environment state, a body's position or
+    its orientation (``STATE_PARTS`` of each ``BODY_POSE_DIM`` slice), is swapped with another sample's
+    (rolled by one), and when the whole environment state is. A policy that moves more with a part that
+    should not matter (a round body's turn, a distractor) than with the one the task is about has found
+    a shortcut. Keys ``{part}.body{k}.dv_action_ms`` / ``.dv_trajectory_ms``, ``all.*`` for the whole."""
+    cfg, dev = policy.cfg, _device(policy)
+    act, traj = normalised_targets(policy, batch)
+    b = act.shape[0]
+    tt = torch.full((b,), float(t), device=dev)
+    x_act = t * noise_action.to(dev).expand_as(act) + (1 - t) * act
+    x_traj = None
+    if traj is not None:
+        tau = policy.trajectory_time(tt)[:, None, None]
+        x_traj = tau * noise_trajectory.to(dev).expand_as(traj) + (1 - tau) * traj
+    env = torch.as_tensor(batch[C.ENVIRONMENT_STATE])
+
+    def v(env_state: Tensor) -> tuple[Tensor, Tensor | None]:
+        va, vt = policy.velocity({**batch, C.ENVIRONMENT_STATE: env_state}, x_act, x_traj, tt, None)
+        return va[..., : cfg.action_dim].float(), None if vt is None else vt[
+            ..., : cfg.trajectory_dim
+        ].float()
+
+    def ms(x: Tensor) -> Tensor:
+        return x.pow(2).mean((1, 2))
+
+    base = v(env)
+    swaps = {"all": _roll(env)}
+    for k in range(env.shape[-1] // C.BODY_POSE_DIM):
+        for part, sl in STATE_PARTS.items():
+            dims = slice(k * C.BODY_POSE_DIM + sl.start, k * C.BODY_POSE_DIM + sl.stop)
+            swapped = env.clone()
+            swapped[:, dims] = _roll(env[:, dims])
+            swaps[f"{part}.body{k}"] = swapped
+    out = {}
+    for name, env_state in swaps.items():
+        va, vt = v(env_state)
+        out[f"{name}.dv_action_ms"] = ms(va - base[0])
+        if vt is not None:
+            out[f"{name}.dv_trajectory_ms"] = ms(vt - base[1])
+    return out
+
+
 # ----- the whole diagnosis ------------------------------------------------------------------------------
 
 
@@ -420,6 +478,9 @@ def _robot_figures(policy, batch, out, na, nt, steps, acc: _Acc, cfg: DiagnoseCo
     window = max(1, round(cfg.grasp_window_s * policy.cfg.control_hz))
     acc.add("teacher_forcing", {"phase": chunk_phase(true, window)})
     acc.add("teacher_forcing.prefix_kept.plan", action_errors(policy, out["action"], true))
+    if policy.cfg.environment_state_dim and C.ENVIRONMENT_STATE in batch and len(true) >= 2:
+        t = min(cfg.times, key=lambda x: abs(x - 0.5))
+        acc.add("state_sensitivity", state_part_sensitivity(policy, batch, t, *shared))
     if not policy.cfg.has_trajectory_expert:
         return
     _, traj = normalised_targets(policy, batch)
@@ -452,10 +513,12 @@ def diagnose(
     cfg: DiagnoseConfig | None = None,
     indices: Mapping[str, np.ndarray] | None = None,
     progress: Callable[[Iterator], Iterator] | None = None,
+    body_names: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Every figure of the module docstring for ``policy`` on ``samples`` (a torch Dataset of samples in
     the contract's form, raw units): a JSON-ready dict. ``indices`` ({"robot", "human"} item indices)
-    defaults to :func:`select_indices`; ``progress`` wraps the batch iterator (e.g. ``tqdm``)."""
+    defaults to :func:`select_indices`; ``progress`` wraps the batch iterator (e.g. ``tqdm``);
+    ``body_names`` names the environment state's bodies (the task's ``bodies``) in its sensitivity block."""
     cfg = cfg or DiagnoseConfig()
     if not cfg.grasp_window_s > 0:
         raise ValueError(f"grasp_window_s must be > 0 seconds, got {cfg.grasp_window_s}")
@@ -494,12 +557,20 @@ def diagnose(
                 examples.append(_example(kind, int(idx[j]), batch, j, plan))
             if kind == "robot":
                 _robot_figures(policy, batch, out, na, nt, steps, acc, cfg, shared)
-    report = _report(acc, policy, cfg, steps, len(robot_idx), len(human_idx))
+    report = _report(acc, policy, cfg, steps, len(robot_idx), len(human_idx), body_names)
     report["examples"] = examples
     return report
 
 
-def _report(acc: _Acc, policy, cfg: DiagnoseConfig, steps: int, n_robot: int, n_human: int) -> dict:
+def _report(
+    acc: _Acc,
+    policy,
+    cfg: DiagnoseConfig,
+    steps: int,
+    n_robot: int,
+    n_human: int,
+    body_names: Sequence[str] | None = None,
+) -> dict:
     mcfg = policy.cfg
     expert = mcfg.has_trajectory_expert
     reasons: dict[str, str] = {}
@@ -587,6 +658,9 @@ def _report(acc: _Acc, policy, cfg: DiagnoseConfig, steps: int, n_robot: int, n_
                 row[prefix] = _sensitivity_row(acc, f"plan_sensitivity.{t:g}.{prefix}")
             ps["by_time"].append(row)
 
+    ss, ss_reason = _state_sensitivity(acc, mcfg, cfg, body_names)
+    if ss is None:
+        reasons["environment_state_sensitivity"] = ss_reason
     report = {
         "variant": mcfg.variant,
         "has_trajectory_expert": expert,
@@ -595,10 +669,59 @@ def _report(acc: _Acc, policy, cfg: DiagnoseConfig, steps: int, n_robot: int, n_
         "teacher_forcing": tf,
         "plan_quality": pq,
         "plan_sensitivity": ps,
+        "environment_state_sensitivity": ss,
     }
     report["summary"] = _summary(report)
     report["null_reasons"] = reasons
     return report
+
+
+def _state_sensitivity(
+    acc: _Acc, mcfg, cfg: DiagnoseConfig, body_names: Sequence[str] | None
+) -> tuple[dict[str, Any] | None, str]:
+    """The ``environment_state_sensitivity`` block (rms changes, and each part's over the whole swap's), or
+    None and why."""
+    if not mcfg.environment_state_dim:
+        return None, "the model reads no environment state"
+    if not len(acc.get("state_sensitivity.all.dv_action_ms")):
+        return None, "needs batches of at least 2 robot frames with an environment state"
+
+    def rms(name: str) -> float | None:
+        v = acc.get(f"state_sensitivity.{name}")
+        return _num(math.sqrt(float(v.mean()))) if len(v) else None
+
+    outputs = ["action", *(["trajectory"] if mcfg.has_trajectory_expert else [])]
+    whole = {o: rms(f"all.dv_{o}_ms") for o in outputs}
+    n = sum(
+        1 for k in acc.values if k.startswith("state_sensitivity.position.") and k.endswith(".dv_action_ms")
+    )
+    names = (
+        list(body_names)
+        if body_names is not None and len(body_names) == n
+        else [f"body {k}" for k in range(n)]
+    )
+    bodies = []
+    for k, name in enumerate(names):
+        row: dict[str, Any] = {"body": name}
+        for part in STATE_PARTS:
+            row[part] = {}
+            for o in outputs:
+                d = rms(f"{part}.body{k}.dv_{o}_ms")
+                row[part][o] = {
+                    "rms_dv": d,
+                    "share": _num(d / whole[o]) if d is not None and whole[o] else None,
+                }
+        bodies.append(row)
+    block = {
+        "units": {
+            "rms_dv": UNITS["velocity_rms"],
+            "share": "rms_dv of the part swapped / rms_dv of the whole environment state swapped",
+        },
+        "t": min(cfg.times, key=lambda x: abs(x - 0.5)),
+        "whole": whole,
+        "bodies": bodies,
+    }
+    return block, ""
 
 
 def _sensitivity_row(acc: _Acc, name: str) -> dict[str, Any]:
@@ -660,6 +783,20 @@ def _summary(report: Mapping[str, Any]) -> dict[str, Any]:
                 f"{k} {v:.3g} ({by_phase[k]['plan']['samples']} frames)" for k, v in phase_mse.items()
             )
         )
+    ss = report.get("environment_state_sensitivity")
+    if ss:
+        parts = [
+            (row[part]["action"]["share"], f"{row['body']} {part}")
+            for row in ss["bodies"]
+            for part in STATE_PARTS
+            if row[part]["action"]["share"] is not None
+        ]
+        if parts:
+            top = sorted(parts, reverse=True)[:3]
+            reading.append(
+                "the environment-state parts the action velocity moves with most, as a share of swapping all "
+                "of it: " + ", ".join(f"{name} {share:.0%}" for share, name in top)
+            )
     return {
         "action_mse_plan": mse["plan"],
         "action_mse_plan_by_phase": phase_mse,
@@ -788,6 +925,7 @@ def diagnose_checkpoint(
     """Load a checkpoint (a run: its latest), diagnose it on ``data``; write diagnose.json and diagnose.png
     to ``out_dir`` when given. ``trials`` > 0 with ``task`` adds :func:`closed_loop`."""
     from traj2action.eval.evaluate import load_policy
+    from traj2action.sim import TASKS, get_task
     from traj2action.train import checkpoint as ck
 
     from .report import write_json
@@ -814,7 +952,9 @@ def diagnose_checkpoint(
         def wrap(it):
             return tqdm(list(it), desc="diagnose", unit="batch", dynamic_ncols=True)
 
-    report = diagnose(policy, samples, cfg, progress=wrap)
+    tasks = trained.get("tasks") or []
+    bodies = get_task(tasks[0]).bodies if len(tasks) == 1 and tasks[0] in TASKS else None
+    report = diagnose(policy, samples, cfg, progress=wrap, body_names=bodies)
     report = {
         "checkpoint": str(path),
         "datasets": [
