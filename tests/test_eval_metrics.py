@@ -30,3 +30,22 @@ def test_t_interval_and_progress_summary():
         summarise("task_progress", [True], None)
     with pytest.raises(ValueError, match="unknown metric"):
         summarise("reward", [True])
+
+
+def test_failure_kind_table_and_a_rolling_sphere_is_not_toppled():
+    from traj2action.eval.metrics import failure_kind
+
+    def obj(held=False, shift=0.0, tilt=0.0):
+        return {"name": "x", "held": held, "shift_m": shift, "lift_m": 0.0, "tilt_deg": tilt}
+
+    assert failure_kind(obj(tilt=60.0, held=True), False) == "toppled"
+    assert failure_kind(obj(held=True), False) == "held"
+    assert failure_kind(obj(shift=0.05), False) == "pushed"
+    assert failure_kind(obj(), False) == "not_moved"
+    assert failure_kind(obj(tilt=None, held=True), False) == "held"  # a sphere reports no tilt
+    assert failure_kind(obj(tilt=60.0), True) is None and failure_kind(None, False) is None
+    from traj2action.sim import make_env
+
+    env = make_env("ptt", image_size=16, render=False)
+    _, info = env.reset(options={"config_index": 0})
+    assert info["object"]["name"] == "tomato" and info["object"]["tilt_deg"] is None

@@ -71,7 +71,7 @@ def failure_kind(obj: Mapping[str, Any] | None, success: bool) -> str | None:
     ``FAILURE_KINDS`` that applies. None for a success or a robot that does not report it."""
     if success or not obj:
         return None
-    if obj["tilt_deg"] > TOPPLED_DEG:
+    if obj.get("tilt_deg") is not None and obj["tilt_deg"] > TOPPLED_DEG:  # None: a sphere, which rolls
         return "toppled"
     if obj["held"]:
         return "held"

@@ -210,7 +210,14 @@ class SimEnv(gym.Env):
         self._contacts, self._finger_contacts = set(), {}
         first = self.task.plan(cfg)[0].obj
         self._trace_start = self.body_pos(first)
-        self._trace = {"name": first, "held": False, "shift_m": 0.0, "lift_m": 0.0, "tilt_deg": 0.0}
+        sphere = self.task.round_bodies.get(first) == "sphere"  # rolls: a tilt is no sign of toppling
+        self._trace = {
+            "name": first,
+            "held": False,
+            "shift_m": 0.0,
+            "lift_m": 0.0,
+            "tilt_deg": None if sphere else 0.0,
+        }
         return self.observe(self.render_images), self._info(success=False, failed=False)
 
     def step(self, action):
@@ -305,15 +312,16 @@ class SimEnv(gym.Env):
     # -- internals -----------------------------------------------------------------------------------
     def _update_trace(self) -> None:
         """What has happened to the first object the task picks, so far this episode: held at any step,
-        and the largest horizontal shift from its start, lift above its rest height and tilt (why a
-        trial failed: ``eval.metrics.failure_kind``)."""
+        and the largest horizontal shift from its start, lift above its rest height and tilt (None for a
+        sphere, which rolls; why a trial failed: ``eval.metrics.failure_kind``)."""
         t, name = self._trace, self._trace["name"]
         pos = self.body_pos(name)
         up = quat_to_matrix(self.body_quat(name))[2, 2]  # the body z axis's world z component
         t["held"] = t["held"] or self.holding(name)
         t["shift_m"] = max(t["shift_m"], round(float(np.linalg.norm(pos[:2] - self._trace_start[:2])), 4))
         t["lift_m"] = max(t["lift_m"], round(float(pos[2] - self.rest_z(name)), 4))
-        t["tilt_deg"] = max(t["tilt_deg"], round(math.degrees(math.acos(np.clip(up, -1.0, 1.0))), 4))
+        if t["tilt_deg"] is not None:
+            t["tilt_deg"] = max(t["tilt_deg"], round(math.degrees(math.acos(np.clip(up, -1.0, 1.0))), 4))
 
     def _info(self, success: bool, failed: bool) -> dict:
         return {
