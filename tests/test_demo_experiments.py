@@ -43,10 +43,13 @@ def test_suite_definitions():
     assert {(s.variant, s.eval_split, s.human) for s in select} == {("baseline", "val", ())}
     assert {(s.eval_task, s.robot[0].episodes) for s in select} == {
         (t, n) for t in ("pwb", "ptt", "srp", "spc") for n in (5, 10, 15, 30)
-    } | {
-        (t, 120) for t in ("ptt", "srp", "spc")
+    } | {("ptt", 40)} | {
+        (t, 120) for t in ("srp", "spc")
     }  # the tasks' own scales (SuiteScale.tasks), shared with main
-    for task in ("ptt", "srp", "spc"):
+    ptt = {s.name: s for s in main if s.eval_task == "ptt"}  # 40 robot demos beside 120 human ones
+    assert {(s.steps, s.robot[0].episodes) for s in ptt.values()} == {(1500, 40)}
+    assert ptt["ptt_traj_human"].human[0].episodes == 120
+    for task in ("srp", "spc"):
         runs = {s.name: s for s in main if s.eval_task == task}
         assert {s.steps for s in runs.values()} == {4000} and {
             s.robot[0].episodes for s in runs.values()
@@ -104,7 +107,7 @@ def test_a_sections_scale_line_names_what_each_task_trains_on():
     from traj2action.experiments.runner import scale_summary
 
     line = scale_summary(suite_runs("zero-shot", "cpu"))
-    assert line.startswith("PTT `sim-state` 120 robot + 0/360 human demos, 4,000 steps;")
+    assert line.startswith("PTT `sim-state` 40 robot + 0/120 human demos, 1,500 steps;")
     assert "PWB" not in line and line.endswith("50 trials per run; training seeds 0, 1, 2")
     main = scale_summary(suite_runs("main", "cpu"))
     assert "PWB `sim-state` 5 robot + 0/120 human demos, 1,500 steps" in main

@@ -63,12 +63,14 @@ SCALES = {
         # PWB, the one task learned from few demos: 30 robot demos sit at the ceiling (88% over three seeds),
         # and on validation 10 score 76% [62.6, 85.7] and 5 score 22% [12.8, 35.2]; 5 robot demos beside
         # 120 human ones is inside the band and the paper's regime of scarce robot data (sixth session).
+        # Since the environment state stopped reporting round bodies' random turn (simulation versions robot
+        # 6, human 8; fifteenth session), PTT's baseline learns from few demos: 8% at 20 and 34% at 40 robot
+        # demos x 1,500 steps on validation, so PTT runs at 40 robot beside 120 human demos; SRP's is 9.0
+        # progress at 30 x 1,500, still below the band.
         tasks=(
             ("pwb", TaskScale(robot_demos=5, human_demos=120, steps=1500)),
-            *(
-                (task, TaskScale(robot_demos=120, human_demos=360, steps=4000))
-                for task in ("ptt", "srp", "spc")
-            ),
+            ("ptt", TaskScale(robot_demos=40, human_demos=120, steps=1500)),
+            *((task, TaskScale(robot_demos=120, human_demos=360, steps=4000)) for task in ("srp", "spc")),
         ),
         curve_task="pwb",  # the one task these from-scratch state policies learn from few robot demos
         seeds=(0, 1, 2),  # issue 15: every cell of main, zero-shot and the curves from at least 3 seeds
