@@ -378,3 +378,12 @@ def test_closed_loop_plan_against_noise_tokens():
         assert rep[mode]["summary"]["trials"] == 1 and len(rep[mode]["successes"]) == 1
     with pytest.raises(ValueError, match="not on task 'srp'"):
         dg.closed_loop(policy, "srp", 1, trained_tasks=["pick up the water bottle"])
+
+
+def test_the_bodies_are_named_by_the_task_the_training_prompts_belong_to():
+    assert dg._sim_task_of(["pick up the tomato and put it in the blue tray"]) == "ptt"
+    assert dg._sim_task_of(["pick up the water bottle"]) == "pwb"
+    assert (
+        dg._sim_task_of(["pick up the water bottle", "stack the yellow and red rings on the pillar"]) is None
+    )
+    assert dg._sim_task_of(["fold the towel"]) is None and dg._sim_task_of([]) is None

@@ -912,6 +912,14 @@ def _data_config(path: Path):
         return DataConfig()
 
 
+def _sim_task_of(prompts: Sequence[str]) -> str | None:
+    """The simulation task all of a checkpoint's training prompts belong to, or None (none, or several)."""
+    from traj2action.sim import TASKS, eval_configs, get_task
+
+    found = [n for n in TASKS if prompts and set(prompts) <= {get_task(n).text(c) for c in eval_configs(n)}]
+    return found[0] if len(found) == 1 else None
+
+
 def diagnose_checkpoint(
     checkpoint: str | Path,
     data: Sequence[str | Path],
@@ -925,7 +933,7 @@ def diagnose_checkpoint(
     """Load a checkpoint (a run: its latest), diagnose it on ``data``; write diagnose.json and diagnose.png
     to ``out_dir`` when given. ``trials`` > 0 with ``task`` adds :func:`closed_loop`."""
     from traj2action.eval.evaluate import load_policy
-    from traj2action.sim import TASKS, get_task
+    from traj2action.sim import get_task
     from traj2action.train import checkpoint as ck
 
     from .report import write_json
@@ -952,8 +960,8 @@ def diagnose_checkpoint(
         def wrap(it):
             return tqdm(list(it), desc="diagnose", unit="batch", dynamic_ncols=True)
 
-    tasks = trained.get("tasks") or []
-    bodies = get_task(tasks[0]).bodies if len(tasks) == 1 and tasks[0] in TASKS else None
+    sim_task = task or _sim_task_of(trained.get("tasks") or [])
+    bodies = get_task(sim_task).bodies if sim_task else None
     report = diagnose(policy, samples, cfg, progress=wrap, body_names=bodies)
     report = {
         "checkpoint": str(path),
