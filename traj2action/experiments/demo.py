@@ -110,8 +110,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         "expert (the paper's method; its plan ahead in flow time and in the endpoint frame); 'plan executed' "
         "is the same checkpoint moving along its own plan's points (model.plan_positions, a departure from "
         "the paper): an action expert trained on 5 robot demos does not follow a plan, not even the "
-        "operator's own. Over 3 seeds on these settings: baseline 17.3%, traj2action 35.3%, plan executed "
-        "91.3%, naive co-training 80.7% (docs/results.md, thirteenth session)."
+        "operator's own. At seed 0 on these settings: baseline 46%, traj2action 40%, plan executed "
+        "84%, naive co-training 82% (docs/results.md, fifteenth session)."
     )
     for r in rows:
         lo, hi = r["ci95"]
