@@ -376,9 +376,8 @@ def state_part_sensitivity(
 
     def v(env_state: Tensor) -> tuple[Tensor, Tensor | None]:
         va, vt = policy.velocity({**batch, C.ENVIRONMENT_STATE: env_state}, x_act, x_traj, tt, None)
-        return va[..., : cfg.action_dim].float(), None if vt is None else vt[
-            ..., : cfg.trajectory_dim
-        ].float()
+        vt = None if vt is None else vt[..., : cfg.trajectory_dim].float()
+        return va[..., : cfg.action_dim].float(), vt
 
     def ms(x: Tensor) -> Tensor:
         return x.pow(2).mean((1, 2))
