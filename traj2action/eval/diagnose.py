@@ -913,9 +913,10 @@ def _data_config(path: Path):
 
 def _sim_task_of(prompts: Sequence[str]) -> str | None:
     """The simulation task all of a checkpoint's training prompts belong to, or None (none, or several)."""
-    from traj2action.sim import TASKS, eval_configs, get_task
+    from traj2action.eval.evaluate import task_prompts
+    from traj2action.sim import TASKS
 
-    found = [n for n in TASKS if prompts and set(prompts) <= {get_task(n).text(c) for c in eval_configs(n)}]
+    found = [n for n in TASKS if prompts and set(prompts) <= task_prompts(n)]
     return found[0] if len(found) == 1 else None
 
 

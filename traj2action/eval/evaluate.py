@@ -189,18 +189,23 @@ def task_metric(task: str) -> str:
     return "task_progress" if get_task(task).num_waypoints > 0 else "success_rate"
 
 
+def task_prompts(task: str) -> set[str]:
+    """Every prompt of a simulation task (from its evaluation configurations; both splits share them)."""
+    from traj2action.sim import eval_configs, get_task
+
+    t = get_task(task)
+    return {t.text(c) for c in eval_configs(task)}
+
+
 def check_trained_for(task: str, trained_tasks: Sequence[str] | None, source: str) -> None:
     """Refuse to evaluate a checkpoint on a task none of whose prompts it was trained on.
 
     The check is per task, not per prompt: a PTT policy trained on yellow-tray prompts may be scored on
     blue-tray ones (the zero-shot experiment).
     """
-    from traj2action.sim import eval_configs, get_task
-
     if not trained_tasks:
         return
-    t = get_task(task)
-    prompts = sorted({t.text(c) for c in eval_configs(task)})  # both splits share the prompts
+    prompts = sorted(task_prompts(task))
     if not set(prompts) & set(trained_tasks):
         raise ValueError(
             f"{source} was trained on tasks {sorted(trained_tasks)}, not on task {task!r} "
