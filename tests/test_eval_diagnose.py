@@ -221,7 +221,7 @@ def test_report_keys_shapes_and_plan_figures(data):
     assert pq["plan_action_agreement"]["ground_truth_vs_true_actions_cm"] < 1e-2
     assert pq["plan_action_agreement"]["plan_vs_sampled_actions_cm"] > 0.1
     assert rep["summary"]["follows_plan"] in (True, False)
-    assert rep["null_reasons"] == {}
+    assert set(rep["null_reasons"]) == {"endpoint_feedback"}  # the fixture's 6-dim state is no sim layout
     kinds = [e["embodiment"] for e in rep["examples"]]
     assert kinds == ["robot", "robot", "human", "human"]
     assert np.asarray(rep["examples"][-1]["plan"]).shape == (TINY.chunk, 3)
@@ -387,3 +387,54 @@ def test_the_bodies_are_named_by_the_task_the_training_prompts_belong_to():
         dg._sim_task_of(["pick up the water bottle", "stack the yellow and red rings on the pillar"]) is None
     )
     assert dg._sim_task_of(["fold the towel"]) is None and dg._sim_task_of([]) is None
+
+
+class ClosesTheLoop(Traj2ActionPolicy):
+    """The tiny policy as a proportional controller: its sampled chunk (exactly, whatever the Euler steps:
+    the velocity field points at a fixed target) moves the endpoint, over its first ``horizon`` steps, by
+    ``gain`` times body 0's position relative to it."""
+
+    def __init__(self, cfg, stats, gain=0.0, horizon=4):
+        super().__init__(cfg, stats)
+        self.gain, self.horizon = gain, horizon
+
+    def velocity(self, obs, x_act, x_traj, t, drop_prefix=None, has_action=None):
+        rel = torch.as_tensor(obs[C.ENVIRONMENT_STATE])[:, :3]
+        target = torch.zeros_like(x_act)
+        target[..., :3] = self.gain / self.horizon * rel[:, None, :]
+        v_act = (x_act - target) / t[:, None, None]
+        return v_act, None if x_traj is None else 0.3 * x_traj
+
+    def sample(self, observation, noise=None, num_steps=None, autocast_dtype=None, use_cache=True):
+        return super().sample(observation, noise, num_steps, autocast_dtype, use_cache=False)
+
+
+@pytest.mark.parametrize(("variant", "gain"), [("traj2action", 0.6), ("baseline", 0.6), ("baseline", 0.0)])
+def test_endpoint_feedback_measures_the_share_of_a_displacement_taken_back(tmp_path, variant, gain):
+    robot = write_synthetic(
+        tmp_path / "robot", "robot", episodes=2, length=24, image_size=32, environment_state_dim=14, fps=10
+    )
+    cfg = override(TINY, [f"variant={variant}", "environment_state_dim=14"])
+    torch.manual_seed(0)
+    policy = ClosesTheLoop(cfg, unit_stats(cfg), gain=gain).eval()
+    dcfg = dg.DiagnoseConfig(samples=8, batch_size=4, plot_samples=1, feedback_horizon_s=0.4)  # 4 steps
+    rep = dg.diagnose(policy, dg.open_samples([robot], cfg), dcfg)
+    fb = rep["endpoint_feedback"]
+    assert fb["horizon_steps"] == 4 and fb["shift_m"] == 0.03
+    measured = [fb[k]["gain"] for k in dg.FEEDBACK_PHASES if fb[k]["samples"]]
+    assert measured and measured == pytest.approx([gain] * len(measured), abs=1e-4)
+    assert rep["summary"]["feedback_gain"].keys() == set(dg.FEEDBACK_PHASES)
+    assert f"take back {gain:.0%}" in " ".join(rep["summary"]["reading"])
+    with pytest.raises(ValueError, match="feedback_shift_m"):
+        dg.diagnose(policy, dg.open_samples([robot], cfg), dg.DiagnoseConfig(samples=4, feedback_shift_m=0))
+
+
+def test_endpoint_feedback_needs_bodies_of_seven_dims(data):
+    """The shared fixture's 6-dim environment state is no sim layout: the figure is null, with its reason,
+    and the direct call says why."""
+    policy = _policy()
+    rep = dg.diagnose(policy, _samples(data, policy, "held_out"), SMALL)
+    assert rep["endpoint_feedback"] is None and "7 dims per body" in rep["null_reasons"]["endpoint_feedback"]
+    batch = {C.STATE: torch.zeros(2, 8), C.ENVIRONMENT_STATE: torch.zeros(2, 6)}
+    with pytest.raises(ValueError, match="6 dims, not 7 per body"):
+        dg.endpoint_feedback(policy, batch, {}, torch.zeros(2, 8, 7), 2, 0.03, 4)

@@ -42,6 +42,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--grasp-window-s", type=float, default=0.5, help="by_phase: a chunk closing within this is 'grasp'"
     )
+    p.add_argument(
+        "--feedback-shift-m",
+        type=float,
+        default=0.03,
+        help="endpoint_feedback: how far the endpoint is moved",
+    )
+    p.add_argument(
+        "--feedback-horizon-s", type=float, default=1.0, help="endpoint_feedback: seconds of actions counted"
+    )
     p.add_argument("--trials", type=int, default=0, help="closed-loop trials in simulation (needs --task)")
     p.add_argument("--task", help="pwb, ptt, srp or spc (for --trials)")
     p.add_argument("--out", type=Path, help="output folder (default: CHECKPOINT/diagnose)")
@@ -69,6 +78,8 @@ def _run(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         num_steps=args.num_steps,
         grasp_window_s=args.grasp_window_s,
+        feedback_shift_m=args.feedback_shift_m,
+        feedback_horizon_s=args.feedback_horizon_s,
         autocast="bf16" if args.bf16 else "none",
     )
     if args.threads > 0:

@@ -41,6 +41,15 @@ the checkpoint was **not** trained on: on training episodes every figure looks b
     large share for a part that should not matter: PTT's policies from 20 demos read the tomato's random
     turn as a key to their training layouts (docs/results.md, fifteenth session). Bodies are named by the
     checkpoint's task (``Task.bodies``) when it was trained on one.
+``endpoint_feedback`` (robot frames with the gripper open, models that read an environment state)
+    Does the policy close the loop? The endpoint is moved ``feedback_shift_m`` sideways, in the robot state
+    and in every body's position relative to it alike (the scene stays, the arm is displaced), in four
+    horizontal directions, and the chunk is sampled again with the same noise: ``gain`` is the share of the
+    displacement its first ``feedback_horizon_s`` of actions take back (1: it heads back to where it was
+    going; 0: it replays the same motion from the displaced start, open loop), by phase (``approach``,
+    ``grasp``). A policy with a low gain cannot correct its own drift: SRP's baseline from 30 demos takes
+    back 2-11% in a second of approach and nothing in the descent, where a 9 mm ring tube needs the
+    centimetre (docs/results.md, sixteenth session).
 
 Variants without a trajectory expert (``baseline``, ``naive_cotrain``) get the action error of plain
 sampling and the environment-state figures; every other figure is null, and ``null_reasons`` (keyed by
@@ -89,7 +98,9 @@ UNITS = {
     "agreement_cm": "cm, distance of start + summed action position deltas and the trajectory, per point",
     "velocity_rms": "normalised units per unit flow time, rms over samples, the 7 action dims, H steps",
     "velocity_mse": "normalised units squared, |predicted - (noise - action)|^2 mean over 7 dims, H steps",
+    "gain": "share of the endpoint's displacement the first feedback_horizon_s of actions take back",
 }
+FEEDBACK_PHASES = PHASES[:2]  # gripper open: a held body's relative position cannot move with the arm
 
 
 @frozen
@@ -103,6 +114,10 @@ class DiagnoseConfig:
     autocast: Literal["none", "bf16"] = "none"
     plot_samples: int = 3  # samples per embodiment kept for the plot
     grasp_window_s: float = 0.5  # by_phase: a frame is in ``grasp`` when its chunk closes within this
+    feedback_shift_m: float = 0.03  # endpoint_feedback: how far the endpoint is displaced
+    feedback_horizon_s: float = (
+        1.0  # endpoint_feedback: actions counted (the evaluation executes 1 s a chunk)
+    )
 
 
 # ----- data ---------------------------------------------------------------------------------------------
@@ -399,6 +414,45 @@ def state_part_sensitivity(
     return out
 
 
+FEEDBACK_DIRECTIONS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+
+
+def endpoint_feedback(
+    policy,
+    batch: Mapping,
+    noise: Mapping[str, Tensor],
+    base: Tensor,
+    steps: int,
+    shift_m: float,
+    horizon: int,
+) -> Tensor:
+    """(B,) feedback gain of each sample (module docstring, ``endpoint_feedback``): the endpoint is moved
+    ``shift_m`` in each of ``FEEDBACK_DIRECTIONS``, in ``observation.state`` (its first 3 dims) and in
+    every body's relative position (``BODY_POSE_DIM`` slices of the environment state), the chunk is
+    sampled with the same ``noise``, and its first ``horizon`` position deltas are compared with those of
+    ``base`` (B, H, 7 raw actions of the unshifted observation): the share of the shift they take back,
+    mean over the directions."""
+    state, env = torch.as_tensor(batch[C.STATE]), torch.as_tensor(batch[C.ENVIRONMENT_STATE])
+    if env.shape[-1] % C.BODY_POSE_DIM:
+        raise ValueError(
+            f"the environment state has {env.shape[-1]} dims, not {C.BODY_POSE_DIM} per body "
+            "(position relative to the endpoint, quaternion): endpoint_feedback cannot shift it"
+        )
+    b, bodies = env.shape[0], env.shape[-1] // C.BODY_POSE_DIM
+    before = base[:, :horizon, :3].float().sum(1)  # (B, 3)
+    gains = []
+    for dx, dy in FEEDBACK_DIRECTIONS:
+        d = torch.tensor([dx, dy, 0.0], dtype=state.dtype, device=state.device) * shift_m
+        moved = state.clone()
+        moved[:, :3] += d
+        seen = env.clone().view(b, bodies, C.BODY_POSE_DIM)
+        seen[..., :3] -= d.to(env.dtype)
+        obs = {**batch, C.STATE: moved, C.ENVIRONMENT_STATE: seen.view(b, -1)}
+        after = policy.sample(obs, noise=noise, num_steps=steps)["action"][:, :horizon, :3].float().sum(1)
+        gains.append((after - before) @ (-d.float()) / shift_m**2)
+    return torch.stack(gains).mean(0)
+
+
 # ----- the whole diagnosis ------------------------------------------------------------------------------
 
 
@@ -480,6 +534,12 @@ def _robot_figures(policy, batch, out, na, nt, steps, acc: _Acc, cfg: DiagnoseCo
     if policy.cfg.environment_state_dim and C.ENVIRONMENT_STATE in batch and len(true) >= 2:
         t = min(cfg.times, key=lambda x: abs(x - 0.5))
         acc.add("state_sensitivity", state_part_sensitivity(policy, batch, t, *shared))
+    env = batch.get(C.ENVIRONMENT_STATE)
+    if policy.cfg.environment_state_dim and env is not None and env.shape[-1] % C.BODY_POSE_DIM == 0:
+        horizon = _feedback_horizon(policy.cfg, cfg)
+        noise = {"action": na, "trajectory": nt} if policy.cfg.has_trajectory_expert else {"action": na}
+        gain = endpoint_feedback(policy, batch, noise, out["action"], steps, cfg.feedback_shift_m, horizon)
+        acc.add("endpoint_feedback", {"gain": gain})
     if not policy.cfg.has_trajectory_expert:
         return
     _, traj = normalised_targets(policy, batch)
@@ -506,6 +566,11 @@ def _robot_figures(policy, batch, out, na, nt, steps, acc: _Acc, cfg: DiagnoseCo
             acc.add(f"plan_sensitivity.{t:g}.{prefix}", s)
 
 
+def _feedback_horizon(mcfg, cfg: DiagnoseConfig) -> int:
+    """Actions of ``endpoint_feedback``: ``feedback_horizon_s`` at the control rate, within one chunk."""
+    return min(mcfg.chunk, max(1, round(cfg.feedback_horizon_s * mcfg.control_hz)))
+
+
 def diagnose(
     policy,
     samples: TorchDataset,
@@ -521,6 +586,11 @@ def diagnose(
     cfg = cfg or DiagnoseConfig()
     if not cfg.grasp_window_s > 0:
         raise ValueError(f"grasp_window_s must be > 0 seconds, got {cfg.grasp_window_s}")
+    if not (cfg.feedback_shift_m > 0 and cfg.feedback_horizon_s > 0):
+        raise ValueError(
+            f"feedback_shift_m and feedback_horizon_s must be > 0, got {cfg.feedback_shift_m} and "
+            f"{cfg.feedback_horizon_s}"
+        )
     mcfg, dev = policy.cfg, _device(policy)
     indices = indices if indices is not None else select_indices(samples, cfg)
     robot_idx, human_idx = (np.asarray(indices.get(k, []), np.int64) for k in ("robot", "human"))
@@ -660,6 +730,9 @@ def _report(
     ss, ss_reason = _state_sensitivity(acc, mcfg, cfg, body_names)
     if ss is None:
         reasons["environment_state_sensitivity"] = ss_reason
+    fb, fb_reason = _feedback(acc, mcfg, cfg)
+    if fb is None:
+        reasons["endpoint_feedback"] = fb_reason
     report = {
         "variant": mcfg.variant,
         "has_trajectory_expert": expert,
@@ -669,6 +742,7 @@ def _report(
         "plan_quality": pq,
         "plan_sensitivity": ps,
         "environment_state_sensitivity": ss,
+        "endpoint_feedback": fb,
     }
     report["summary"] = _summary(report)
     report["null_reasons"] = reasons
@@ -720,6 +794,27 @@ def _state_sensitivity(
         "whole": whole,
         "bodies": bodies,
     }
+    return block, ""
+
+
+def _feedback(acc: _Acc, mcfg, cfg: DiagnoseConfig) -> tuple[dict[str, Any] | None, str]:
+    """The ``endpoint_feedback`` block (gain by phase, gripper open), or None and why."""
+    if not mcfg.environment_state_dim:
+        return None, "the model reads no environment state (the endpoint cannot be displaced in it)"
+    gain, phase = acc.get("endpoint_feedback.gain"), acc.get("teacher_forcing.phase")
+    if not len(gain) or len(gain) != len(phase):
+        return None, (
+            f"needs robot frames whose environment state is {C.BODY_POSE_DIM} dims per body (position "
+            "relative to the endpoint, quaternion), as the simulation's"
+        )
+    block: dict[str, Any] = {
+        "units": {"gain": UNITS["gain"]},
+        "shift_m": cfg.feedback_shift_m,
+        "horizon_steps": _feedback_horizon(mcfg, cfg),
+        "directions": [list(d) for d in FEEDBACK_DIRECTIONS],
+    }
+    for i, kind in enumerate(FEEDBACK_PHASES):
+        block[kind] = _group(acc, "endpoint_feedback", ("gain",), phase == i)
     return block, ""
 
 
@@ -796,7 +891,17 @@ def _summary(report: Mapping[str, Any]) -> dict[str, Any]:
                 "the environment-state parts the action velocity moves with most, as a share of swapping all "
                 "of it: " + ", ".join(f"{name} {share:.0%}" for share, name in top)
             )
+    fb = report.get("endpoint_feedback") or {}
+    gains = {k: (fb.get(k) or {}).get("gain") for k in FEEDBACK_PHASES}
+    shown = [f"{gains[k]:.0%} of it on {k} frames" for k in FEEDBACK_PHASES if gains[k] is not None]
+    if shown:
+        reading.append(
+            f"displaced {fb['shift_m'] * 100:g} cm, the endpoint's next {fb['horizon_steps']} actions take back "
+            + ", ".join(shown)
+            + " (100%: closed loop; 0%: the demonstrations replayed open loop)"
+        )
     return {
+        "feedback_gain": gains,
         "action_mse_plan": mse["plan"],
         "action_mse_plan_by_phase": phase_mse,
         "action_mse_ground_truth": mse["ground_truth"],
