@@ -48,8 +48,8 @@ the checkpoint was **not** trained on: on training episodes every figure looks b
     displacement its first ``feedback_horizon_s`` of actions take back (1: it heads back to where it was
     going; 0: it replays the same motion from the displaced start, open loop), by phase (``approach``,
     ``grasp``). A policy with a low gain cannot correct its own drift: SRP's baseline from 30 demos takes
-    back 2-11% in a second of approach and nothing in the descent, where a 9 mm ring tube needs the
-    centimetre (docs/results.md, sixteenth session).
+    back 21% in a second of approach and nothing in the last 0.5 s before the grasp, where a 9 mm ring
+    tube needs the centimetre (docs/results.md, sixteenth session).
 
 Variants without a trajectory expert (``baseline``, ``naive_cotrain``) get the action error of plain
 sampling and the environment-state figures; every other figure is null, and ``null_reasons`` (keyed by
