@@ -46,7 +46,8 @@ def test_bench_train_times_a_reference_commit_in_the_same_run_and_cleans_up(caps
     assert main([*args, "--reference", "HEAD"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["reference"]["commit"] == "HEAD" and out["reference"]["preset"] == "tiny"
+    # the reported ratio is rounded to 0.01: a slow reference (a loaded machine) makes that more than 1%
     assert out["speedup_vs_reference"] == pytest.approx(
-        out["samples_per_s"] / out["reference"]["samples_per_s"], rel=0.01
+        out["samples_per_s"] / out["reference"]["samples_per_s"], abs=0.006
     )
     assert worktrees() == before
