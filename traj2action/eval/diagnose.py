@@ -115,9 +115,8 @@ class DiagnoseConfig:
     plot_samples: int = 3  # samples per embodiment kept for the plot
     grasp_window_s: float = 0.5  # by_phase: a frame is in ``grasp`` when its chunk closes within this
     feedback_shift_m: float = 0.03  # endpoint_feedback: how far the endpoint is displaced
-    feedback_horizon_s: float = (
-        1.0  # endpoint_feedback: actions counted (the evaluation executes 1 s a chunk)
-    )
+    # endpoint_feedback: the seconds of actions counted (the evaluation executes 1 s of each chunk)
+    feedback_horizon_s: float = 1.0
 
 
 # ----- data ---------------------------------------------------------------------------------------------
