@@ -528,7 +528,8 @@ def _robot_figures(policy, batch, out, na, nt, steps, acc: _Acc, cfg: DiagnoseCo
     """Teacher forcing, plan/action agreement and plan sensitivity of one batch of robot frames."""
     true = batch[C.ACTION]
     window = max(1, round(cfg.grasp_window_s * policy.cfg.control_hz))
-    acc.add("teacher_forcing", {"phase": chunk_phase(true, window)})
+    phase = chunk_phase(true, window)
+    acc.add("teacher_forcing", {"phase": phase})
     acc.add("teacher_forcing.prefix_kept.plan", action_errors(policy, out["action"], true))
     if policy.cfg.environment_state_dim and C.ENVIRONMENT_STATE in batch and len(true) >= 2:
         t = min(cfg.times, key=lambda x: abs(x - 0.5))
@@ -537,7 +538,19 @@ def _robot_figures(policy, batch, out, na, nt, steps, acc: _Acc, cfg: DiagnoseCo
     if policy.cfg.environment_state_dim and env is not None and env.shape[-1] % C.BODY_POSE_DIM == 0:
         horizon = _feedback_horizon(policy.cfg, cfg)
         noise = {"action": na, "trajectory": nt} if policy.cfg.has_trajectory_expert else {"action": na}
-        gain = endpoint_feedback(policy, batch, noise, out["action"], steps, cfg.feedback_shift_m, horizon)
+        # Only frames with the gripper open are reported (FEEDBACK_PHASES): the held ones are not sampled.
+        rows = phase < len(FEEDBACK_PHASES)
+        gain = torch.full((len(true),), float("nan"), device=true.device)
+        if rows.any():
+            keep = rows.nonzero().flatten().tolist()
+            sub = {
+                k: v[rows] if isinstance(v, Tensor) else [v[i] for i in keep] if isinstance(v, list) else v
+                for k, v in batch.items()
+            }
+            sub_noise = {k: v[rows] for k, v in noise.items()}
+            gain[rows] = endpoint_feedback(
+                policy, sub, sub_noise, out["action"][rows], steps, cfg.feedback_shift_m, horizon
+            )
         acc.add("endpoint_feedback", {"gain": gain})
     if not policy.cfg.has_trajectory_expert:
         return
