@@ -32,8 +32,9 @@ def test_suite_definitions():
     fps = suite_runs("fps", "cpu")  # one seed: not a suite the issue asks seeds of
     assert {dict(s.tags)["human_fps"] for s in fps} == {30, 15, 10} and len(fps) == 9
     zs = [s for s in suite_runs("zero-shot", "cpu") if s.seed == 0]
-    assert all(d.tray == "yellow" for s in zs for d in s.robot)
-    assert zs[1].eval_configs == blue_tray_configs() and 0 < len(blue_tray_configs()) < 50
+    assert all(d.tray == "yellow" for s in zs for d in s.robot) and len(zs) == 4
+    assert {s.eval_configs for s in zs} == {blue_tray_configs()} and 0 < len(blue_tray_configs()) < 50
+    assert {s.variant for s in zs if s.human} == {"traj2action", "naive_cotrain"}
     scaling = [sum(d.episodes for d in s.human) for s in suite_runs("scaling", "cpu") if s.seed == 0]
     assert scaling == sorted(scaling) and scaling[0] == 0
     for name in ("scaling", "substitution", "fps"):  # the curves run on the scale's task
@@ -170,8 +171,8 @@ def test_tiny_zero_shot_suite_end_to_end(tmp_path):
     md = tmp_path / "docs" / "results.md"
     result = run_suite("zero-shot", tmp_path / "out", "tiny", results_md=md, progress=False)
     rows = result["rows"]
-    assert [r["run"] for r in rows] == ["zs_baseline", "zs_traj_human"]
-    assert rows[1]["paper"] == 12 and rows[0]["paper"] is None
+    assert [r["run"] for r in rows] == ["zs_baseline", "zs_traj_human", "zs_naive", "zs_traj_plan"]
+    assert [r["paper"] for r in rows] == [None, 12, None, None]
     assert all(r["trials"] == 2 for r in rows)
     saved = json.loads((tmp_path / "out" / "zero-shot" / "results.json").read_text())
     assert saved["rows"][1]["command"].startswith("traj2action train")
@@ -191,7 +192,7 @@ def test_a_suite_run_in_parts_keeps_every_recorded_row_and_retires_stale_ones(tm
     both = run_suite("zero-shot", tmp_path / "b", "tiny", only=["zs_baseline"], results_md=md, progress=False)
     assert [r["run"] for r in both["rows"]] == ["zs_baseline", "zs_traj_human"]  # the suite's order
     assert [r["run"] for r in json.loads(record.read_text())["rows"]] == ["zs_baseline", "zs_traj_human"]
-    assert "2 of the suite's 2 runs are recorded" in md.read_text()
+    assert "2 of the suite's 4 runs are recorded" in md.read_text()
     # A row whose spec is no longer the suite's (here: other steps) is retired, not mixed in.
     for path in (record, tmp_path / "b" / "zero-shot" / "results.json"):
         saved = json.loads(path.read_text())

@@ -35,8 +35,8 @@ class SuiteScale(Scale):
     # `sim` preset (34% with the earlier 12 px / bytes one; docs/results.md): inside 15-70%, where the state
     # preset's baseline sits at the ceiling.
     image_steps: int = 1500
-    # The task of the scaling, substitution and fps suites. The paper runs them on PTT; at a scale where
-    # PTT sits at the floor for every variant (docs/results.md) the curves would only measure zeros.
+    # The task of the scaling, substitution and fps suites: the paper runs them on PTT. A scale where PTT
+    # sits at the floor for every variant would run them elsewhere: the curves would only measure zeros.
     curve_task: str = "ptt"
     # Training seeds of the suites in SEEDED_SUITES: every run is trained once per seed on the same data
     # (seed 0 keeps the run's name, seed k adds "_sk"), and the tables pool each row over its seeds.
@@ -72,7 +72,9 @@ SCALES = {
             ("ptt", TaskScale(robot_demos=40, human_demos=120, steps=1500)),
             *((task, TaskScale(robot_demos=120, human_demos=360, steps=4000)) for task in ("srp", "spc")),
         ),
-        curve_task="pwb",  # the one task these from-scratch state policies learn from few robot demos
+        # The paper's task for the curves: since simulation versions 6/8 PTT is learned at this scale (robot-only
+        # 36%, co-trained 88-96% on `main`'s seed 0-1), so the curves no longer run on PWB (seventeenth session).
+        curve_task="ptt",
         seeds=(0, 1, 2),  # issue 15: every cell of main, zero-shot and the curves from at least 3 seeds
     ),
     # Smoke test of the suite definitions.
@@ -257,22 +259,27 @@ def blue_tray_configs() -> tuple[int, ...]:
 
 
 def suite_zero_shot(scale: SuiteScale) -> list[RunSpec]:
-    """PTT with robot demos for the yellow tray only and human demos for both; scored on blue-tray prompts."""
+    """PTT with robot demos for the yellow tray only and human demos for both; scored on blue-tray prompts.
+    Beside the paper's two rows, naive co-training on the same data (do human demos alone carry the blue
+    tray, without a trajectory expert?) and the plan-executed study."""
     scale = for_task(scale, "ptt")
     robot = [_data("ptt", "robot", scale.robot_demos, scale, tray="yellow")]
     human = [_data("ptt", "human", scale.human_demos, scale)]
-    blue = blue_tray_configs()[: scale.trials]
+    blue = {"eval_configs": blue_tray_configs()[: scale.trials]}
     return [
-        _run(scale, "zs_baseline", "baseline", "baseline", "ptt", robot, eval_configs=blue),
+        _run(scale, "zs_baseline", "baseline", "baseline", "ptt", robot, **blue),
+        _run(scale, "zs_traj_human", "traj_expert_with_human", "traj2action", "ptt", robot, human, **blue),
+        _run(scale, "zs_naive", "naive_cotrain", "naive_cotrain", "ptt", robot, human, **blue),
         _run(
             scale,
-            "zs_traj_human",
-            "traj_expert_with_human",
+            "zs_traj_plan",
+            "traj_expert_plan_executed",
             "traj2action",
             "ptt",
             robot,
             human,
-            eval_configs=blue,
+            overrides=PLAN_EXECUTED_OVERRIDES,
+            **blue,
         ),
     ]
 
