@@ -109,7 +109,8 @@ def test_a_sections_scale_line_names_what_each_task_trains_on():
 
     line = scale_summary(suite_runs("zero-shot", "cpu"))
     assert line.startswith("PTT `sim-state` 40 robot + 0/120 human demos, 1,500 steps;")
-    assert "PWB" not in line and line.endswith("50 trials per run; training seeds 0, 1, 2")
+    blue = len(blue_tray_configs())  # the runs score on the blue-tray configurations only
+    assert "PWB" not in line and line.endswith(f"; {blue} trials per run; training seeds 0, 1, 2")
     main = scale_summary(suite_runs("main", "cpu"))
     assert "PWB `sim-state` 5 robot + 0/120 human demos, 1,500 steps" in main
     assert "PWB `sim` 30 robot + 0/90 human demos" in main

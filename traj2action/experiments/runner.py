@@ -359,7 +359,7 @@ def scale_summary(specs: list[RunSpec]) -> str:
         f"{values(g['steps'])} steps"
         for (task, preset), g in groups.items()
     ]
-    trials = values({s.trials for s in specs})
+    trials = values({s.trials if s.eval_configs is None else len(s.eval_configs) for s in specs})
     seeds = ", ".join(str(x) for x in sorted({s.seed for s in specs}))
     return f"{'; '.join(parts)}; {trials} trials per run; training seeds {seeds}"
 
