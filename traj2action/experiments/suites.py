@@ -72,8 +72,8 @@ SCALES = {
             ("ptt", TaskScale(robot_demos=40, human_demos=120, steps=1500)),
             *((task, TaskScale(robot_demos=120, human_demos=360, steps=4000)) for task in ("srp", "spc")),
         ),
-        # The paper's task for the curves: since simulation versions 6/8 PTT is learned at this scale (robot-only
-        # 36%, co-trained 88-96% on `main`'s seed 0-1), so the curves no longer run on PWB (seventeenth session).
+        # The paper's task for the curves: since simulation versions 6/8 PTT is learned at this scale (`main`
+        # over three seeds: robot-only 36%, co-trained 88-93%), so the curves no longer run on PWB.
         curve_task="ptt",
         seeds=(0, 1, 2),  # issue 15: every cell of main, zero-shot and the curves from at least 3 seeds
     ),
