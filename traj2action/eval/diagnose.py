@@ -501,6 +501,15 @@ def _to_batch(samples: TorchDataset, idx: np.ndarray, cfg, dev) -> dict[str, Any
     return {k: v.to(dev) if isinstance(v, Tensor) else v for k, v in batch.items()}
 
 
+def _take(batch: Mapping[str, Any], rows: Tensor) -> dict[str, Any]:
+    """The frames of a collated batch where ``rows`` (B,) bool is set: tensors and per-frame lists alike."""
+    keep = rows.nonzero().flatten().tolist()
+    return {
+        k: v[rows] if isinstance(v, Tensor) else [v[i] for i in keep] if isinstance(v, list) else v
+        for k, v in batch.items()
+    }
+
+
 def _noise(cfg, n: int, seed: int, dev) -> tuple[Tensor, Tensor]:
     g = torch.Generator().manual_seed(seed)
     na = torch.randn(n, cfg.chunk, cfg.max_action_dim, generator=g)
@@ -542,14 +551,14 @@ def _robot_figures(policy, batch, out, na, nt, steps, acc: _Acc, cfg: DiagnoseCo
         rows = phase < len(FEEDBACK_PHASES)
         gain = torch.full((len(true),), float("nan"), device=true.device)
         if rows.any():
-            keep = rows.nonzero().flatten().tolist()
-            sub = {
-                k: v[rows] if isinstance(v, Tensor) else [v[i] for i in keep] if isinstance(v, list) else v
-                for k, v in batch.items()
-            }
-            sub_noise = {k: v[rows] for k, v in noise.items()}
             gain[rows] = endpoint_feedback(
-                policy, sub, sub_noise, out["action"][rows], steps, cfg.feedback_shift_m, horizon
+                policy,
+                _take(batch, rows),
+                _take(noise, rows),
+                out["action"][rows],
+                steps,
+                cfg.feedback_shift_m,
+                horizon,
             )
         acc.add("endpoint_feedback", {"gain": gain})
     if not policy.cfg.has_trajectory_expert:
