@@ -14,15 +14,27 @@ from traj2action.experiments.suites import SCALES, SUITES, blue_tray_configs, su
 
 def test_suite_definitions():
     main = [s for s in suite_runs("main", "cpu") if s.seed == 0]
-    assert len(main) == 22 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
-    assert [s.preset for s in main].count("sim") == 2  # the image-based PWB pair
+    assert len(main) == 24 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
+    image = {s.name: s for s in main if s.preset == "sim"}  # PWB from images: its own four variants
+    assert {s.variant for s in image.values()} == {"baseline", "traj2action", "naive_cotrain"} and len(
+        image
+    ) == 4
+    assert (
+        image["pwb_img_baseline"].robot[0].episodes == 30 and image["pwb_img_naive"].human[0].episodes == 120
+    )
     for task in ("pwb", "srp"):
         for preset in ("sim-state", "sim"):  # the image pair is its own comparison, on its own data
             robot = {s.robot for s in main if s.eval_task == task and s.preset == preset}
             assert len(robot) <= 1  # every variant of a task trains on the same robot data
     pwb = {s.name: s for s in main if s.eval_task == "pwb" and s.preset == "sim-state"}
     assert pwb["pwb_baseline"].robot[0].episodes == 5 and pwb["pwb_traj_human"].human[0].episodes == 120
-    for task in ("pwb", "ptt", "srp", "spc"):  # the plan-executed study: the with-human run plus its settings
+    for task in (
+        "pwb",
+        "ptt",
+        "srp",
+        "spc",
+        "pwb_img",
+    ):  # the plan-executed study: the with-human run and its
         paper, plan = (next(s for s in main if s.name == f"{task}_{n}") for n in ("traj_human", "traj_plan"))
         assert plan.overrides == (*paper.overrides, *PLAN_EXECUTED_OVERRIDES)
         assert (
@@ -47,6 +59,9 @@ def test_suite_definitions():
     } | {("ptt", 40)} | {
         (t, 120) for t in ("srp", "spc")
     }  # the tasks' own scales (SuiteScale.tasks), shared with main
+    assert [s.name for s in select if s.preset == "sim"] == [
+        "pwb_img_baseline"
+    ]  # main's, scored on validation
     ptt = {s.name: s for s in main if s.eval_task == "ptt"}  # 40 robot demos beside 120 human ones
     assert {(s.steps, s.robot[0].episodes) for s in ptt.values()} == {(1500, 40)}
     assert ptt["ptt_traj_human"].human[0].episodes == 120
@@ -113,7 +128,7 @@ def test_a_sections_scale_line_names_what_each_task_trains_on():
     assert "PWB" not in line and line.endswith(f"; {blue} trials per run; training seeds 0, 1, 2")
     main = scale_summary(suite_runs("main", "cpu"))
     assert "PWB `sim-state` 5 robot + 0/120 human demos, 1,500 steps" in main
-    assert "PWB `sim` 30 robot + 0/90 human demos" in main
+    assert "PWB `sim` 30 robot + 0/120 human demos" in main
 
 
 def test_shared_runs_are_mains_runs_with_the_same_command(tmp_path):
@@ -122,7 +137,7 @@ def test_shared_runs_are_mains_runs_with_the_same_command(tmp_path):
     main = {s.name: s for s in suite_runs("main", "cpu")}
     shared = [s for name in SUITES for s in suite_runs(name, "cpu") if s.shared_with]
     task = SCALES["cpu"].curve_task
-    selected = {f"{t}_baseline" for t in ("pwb", "ptt", "srp", "spc")}  # select's runs at main's scale
+    selected = {f"{t}_baseline" for t in ("pwb", "ptt", "srp", "spc", "pwb_img")}  # select's, at main's scale
     seeded = ("", "_s1", "_s2")  # the curves' ends are main's runs, seed by seed
     curves = {f"{task}_{run}{k}" for run in ("baseline", "traj_robot", "traj_human") for k in seeded}
     assert {s.name for s in shared} == curves | selected

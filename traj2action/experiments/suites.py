@@ -153,20 +153,34 @@ def suite_main(scale: SuiteScale) -> list[RunSpec]:
                 overrides=PLAN_EXECUTED_OVERRIDES,
             ),
         ]
-    # Images (the paper's setting) on PWB only: this CPU trains the image preset ~5x slower (docs/results.md).
+    return runs + _image_runs(scale)
+
+
+def _image_runs(scale: SuiteScale) -> list[RunSpec]:
+    """PWB from images (the paper's observation) beside the state-based suite: on the state proxy the prefix
+    hands the action expert exact object poses, so only here can a plan carry what the observation lacks.
+    The scale's default robot demos (not PWB's own: from images the baseline needs more) beside PWB's human
+    set."""
     robot = [_data("pwb", "robot", scale.robot_demos, scale)]
-    human = [_data("pwb", "human", scale.human_demos, scale)]
+    human = [_data("pwb", "human", for_task(scale, "pwb").human_demos, scale)]
     image = {"preset": scale.image_preset, "steps": scale.image_steps}
-    runs += [
-        dataclasses.replace(
-            _run(scale, "pwb_img_baseline", "baseline_pi0", "baseline", "pwb", robot), **image
-        ),
-        dataclasses.replace(
-            _run(scale, "pwb_img_traj_human", "traj_expert_with_human", "traj2action", "pwb", robot, human),
-            **image,
-        ),
+    rows = [
+        ("pwb_img_baseline", "baseline_pi0", "baseline", ()),
+        ("pwb_img_traj_human", "traj_expert_with_human", "traj2action", human),
+        ("pwb_img_naive", "naive_cotrain", "naive_cotrain", human),
     ]
-    return runs
+    runs = [dataclasses.replace(_run(scale, n, lab, v, "pwb", robot, h), **image) for n, lab, v, h in rows]
+    plan = _run(
+        scale,
+        "pwb_img_traj_plan",
+        "traj_expert_plan_executed",
+        "traj2action",
+        "pwb",
+        robot,
+        human,
+        overrides=PLAN_EXECUTED_OVERRIDES,
+    )
+    return [*runs, dataclasses.replace(plan, **image)]
 
 
 def _from_main(scale: SuiteScale, name: str, **fields) -> RunSpec:
@@ -442,7 +456,8 @@ def suite_select(scale: SuiteScale) -> list[RunSpec]:
             )
         )
         runs += sorted(rows, key=lambda r: r.robot[0].episodes)
-    return runs
+    # PWB from images: main's image baseline, scored on validation before its other image rows are read.
+    return [*runs, dataclasses.replace(_image_runs(scale)[0], eval_split="val", shared_with="main")]
 
 
 SUITES: dict[str, Callable[[SuiteScale], list[RunSpec]]] = {
