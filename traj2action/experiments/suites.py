@@ -30,7 +30,7 @@ class TaskScale:
 @frozen
 class SuiteScale(Scale):
     tasks: tuple[tuple[str, TaskScale], ...] = ()  # per-task departures from the defaults above
-    image_preset: str = "sim"  # the image-based PWB pair kept beside the state-based suite
+    image_preset: str = "sim"  # the image-based PWB rows kept beside the state-based suite
     # PWB from images, 30 robot demos x 1,500 steps: 30% [19, 44] on validation with the 16 px / hashed-word
     # `sim` preset (34% with the earlier 12 px / bytes one; docs/results.md): inside 15-70%, where the state
     # preset's baseline sits at the ceiling.
