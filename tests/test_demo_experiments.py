@@ -16,25 +16,18 @@ def test_suite_definitions():
     main = [s for s in suite_runs("main", "cpu") if s.seed == 0]
     assert len(main) == 24 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
     image = {s.name: s for s in main if s.preset == "sim"}  # PWB from images: its own four variants
-    assert {s.variant for s in image.values()} == {"baseline", "traj2action", "naive_cotrain"} and len(
-        image
-    ) == 4
-    assert (
-        image["pwb_img_baseline"].robot[0].episodes == 30 and image["pwb_img_naive"].human[0].episodes == 120
-    )
+    assert len(image) == 4
+    assert {s.variant for s in image.values()} == {"baseline", "traj2action", "naive_cotrain"}
+    assert image["pwb_img_baseline"].robot[0].episodes == 30
+    assert image["pwb_img_naive"].human[0].episodes == 120  # PWB's human set, as the state rows
     for task in ("pwb", "srp"):
         for preset in ("sim-state", "sim"):  # the image pair is its own comparison, on its own data
             robot = {s.robot for s in main if s.eval_task == task and s.preset == preset}
             assert len(robot) <= 1  # every variant of a task trains on the same robot data
     pwb = {s.name: s for s in main if s.eval_task == "pwb" and s.preset == "sim-state"}
     assert pwb["pwb_baseline"].robot[0].episodes == 5 and pwb["pwb_traj_human"].human[0].episodes == 120
-    for task in (
-        "pwb",
-        "ptt",
-        "srp",
-        "spc",
-        "pwb_img",
-    ):  # the plan-executed study: the with-human run and its
+    # The plan-executed study: the with-human run plus its settings, on every task and from images.
+    for task in ("pwb", "ptt", "srp", "spc", "pwb_img"):
         paper, plan = (next(s for s in main if s.name == f"{task}_{n}") for n in ("traj_human", "traj_plan"))
         assert plan.overrides == (*paper.overrides, *PLAN_EXECUTED_OVERRIDES)
         assert (
@@ -59,9 +52,8 @@ def test_suite_definitions():
     } | {("ptt", 40)} | {
         (t, 120) for t in ("srp", "spc")
     }  # the tasks' own scales (SuiteScale.tasks), shared with main
-    assert [s.name for s in select if s.preset == "sim"] == [
-        "pwb_img_baseline"
-    ]  # main's, scored on validation
+    image_select = [s.name for s in select if s.preset == "sim"]
+    assert image_select == ["pwb_img_baseline"]  # main's image baseline, scored on validation
     ptt = {s.name: s for s in main if s.eval_task == "ptt"}  # 40 robot demos beside 120 human ones
     assert {(s.steps, s.robot[0].episodes) for s in ptt.values()} == {(1500, 40)}
     assert ptt["ptt_traj_human"].human[0].episodes == 120

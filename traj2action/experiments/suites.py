@@ -32,8 +32,8 @@ class SuiteScale(Scale):
     tasks: tuple[tuple[str, TaskScale], ...] = ()  # per-task departures from the defaults above
     image_preset: str = "sim"  # the image-based PWB rows kept beside the state-based suite
     # PWB from images, 30 robot demos x 1,500 steps: 30% [19, 44] on validation with the 16 px / hashed-word
-    # `sim` preset (34% with the earlier 12 px / bytes one; docs/results.md): inside 15-70%, where the state
-    # preset's baseline sits at the ceiling.
+    # `sim` preset (34% with the earlier 12 px / bytes one; docs/results.md), and 40% [28, 54] on simulation
+    # versions 6/8 (eighteenth session): inside 15-70%.
     image_steps: int = 1500
     # The task of the scaling, substitution and fps suites: the paper runs them on PTT. A scale where PTT
     # sits at the floor for every variant would run them elsewhere: the curves would only measure zeros.
