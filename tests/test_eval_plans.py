@@ -121,3 +121,21 @@ def test_eval_with_the_oracle_plan_records_it_and_refuses_what_it_cannot_do(tmp_
     with pytest.raises(SystemExit):
         main(["eval", "--checkpoint", str(ckpt), "--task", "pwb", "--plan", "mine"])
     assert "invalid choice: 'mine'" in capsys.readouterr().err
+
+
+def test_eval_on_a_collections_layouts_starts_trial_k_as_its_episode_k(tmp_path):
+    from traj2action.eval.evaluate import layout_reset_options
+    from traj2action.sim import collect
+    from traj2action.sim.collection import collection_layouts
+
+    data = tmp_path / "data"
+    collect("pwb", "robot", 2, data, seed=0, image_size=16, progress=False)
+    cfg = EvalConfig(trials=2, max_steps=2, videos=0, layouts=str(data))
+    _, seeds = collection_layouts(data)
+    assert [layout_reset_options(cfg, "pwb")(k) for k in range(2)] == [{"seed": s} for s in seeds]
+    report = evaluate_checkpoint(_run(tmp_path, "traj2action"), "pwb", tmp_path / "own", cfg, progress=False)
+    assert report["config"]["layouts"] == str(data) and report["summary"]["trials"] == 2
+    with pytest.raises(ValueError, match=r"has 2 episodes \(0..1\); trial 2 has none"):
+        layout_reset_options(EvalConfig(trials=3, layouts=str(data)), "pwb")
+    with pytest.raises(ValueError, match="holds pwb layouts, not ptt"):
+        layout_reset_options(cfg, "ptt")

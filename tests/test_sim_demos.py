@@ -131,6 +131,30 @@ def test_collect_robot_reads_back(tmp_path):
     assert ds.episode_task(0) == "pick up the water bottle"
 
 
+def test_a_collection_names_the_seed_that_restores_each_episodes_layout(tmp_path):
+    from traj2action.data import Dataset
+    from traj2action.errors import RunError
+    from traj2action.sim.collection import COLLECTION_META, collection_layouts
+
+    collect("pwb", "robot", 2, tmp_path / "r", seed=3, image_size=16, progress=False)
+    task, seeds = collection_layouts(tmp_path / "r")
+    assert task == "pwb" and len(seeds) == 2
+    env = make_env("pwb", embodiment="robot", image_size=16, render=False)
+    for k, seed in enumerate(seeds):  # the layout and start pose of episode k
+        obs, _ = env.reset(seed=seed)
+        np.testing.assert_allclose(obs[STATE], Dataset(tmp_path / "r").episode(k)[STATE][0], atol=1e-6)
+    meta = tmp_path / "r" / COLLECTION_META
+    record = json.loads(meta.read_text())
+    del record["seeds"]  # a record of before seeds were kept: derived where no attempt failed
+    meta.write_text(json.dumps(record))
+    assert collection_layouts(tmp_path / "r") == (task, seeds)
+    meta.write_text(json.dumps({**record, "attempts": 3}))
+    with pytest.raises(RunError, match="does not say which seeds"):
+        collection_layouts(tmp_path / "r")
+    with pytest.raises(RunError, match="not a simulated collection"):
+        collection_layouts(tmp_path)
+
+
 def test_collect_human_reads_back(tmp_path):
     from traj2action.data import Dataset
 
@@ -217,6 +241,9 @@ def test_a_killed_collection_resumes_to_the_dataset_an_uninterrupted_one_writes(
     assert a.num_episodes == b.num_episodes == 3
     for key in (STATE, ACTION, TRAJECTORY_STATE):
         np.testing.assert_array_equal(a.column(key), b.column(key))
+    from traj2action.sim.collection import collection_layouts
+
+    assert collection_layouts(killed) == collection_layouts(straight)  # the resumed record's seeds too
     assert (
         collect("pwb", "robot", 3, killed, seed=0, image_size=16, progress=False, resume=True)["episodes"]
         == 3

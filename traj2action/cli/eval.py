@@ -29,6 +29,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="eval: the 50 reported configurations; val: 50 held-out ones, for choosing scales and settings",
     )
     p.add_argument(
+        "--layouts",
+        help="a simulated dataset folder: trial k starts as its episode k did (its training layouts, to tell "
+        "an under-fitted policy from one short of data) instead of configuration k of --split",
+    )
+    p.add_argument(
         "--control-hz", type=float, help="execution rate (default: the checkpoint's training rate)"
     )
     p.add_argument("--out", type=Path, help="output folder (default: CHECKPOINT/eval_TASK)")
@@ -83,6 +88,7 @@ def _run(args: argparse.Namespace) -> int:
         videos=args.videos,
         plan=args.plan,
         plan_positions=args.plan_positions,
+        layouts=args.layouts,
     )
     out = args.out or Path(args.checkpoint) / f"eval_{args.task}"
     report = evaluate_checkpoint(args.checkpoint, args.task, out, cfg, progress=not args.no_progress)

@@ -58,6 +58,10 @@ class EvalConfig:
     # Execute the plan's positions (model.plan_positions) or not; None: as the checkpoint says (the report
     # records the setting used).
     plan_positions: bool | None = None
+    # A simulated dataset folder: trial k starts as its episode k did (layout and start pose) instead of
+    # configuration k of ``split``, to score a policy on its own training layouts (a policy that fails
+    # there is under-fitted or broken, not short of data).
+    layouts: str | None = None
 
 
 def trial_indices(cfg: EvalConfig) -> list[int]:
@@ -157,6 +161,21 @@ def run_trials(
     return rows, records, videos
 
 
+def layout_reset_options(cfg: EvalConfig, task: str) -> Callable[[int], dict[str, Any]]:
+    """Reset options that start trial k as episode k of the collection ``cfg.layouts`` started."""
+    from traj2action.sim.collection import collection_layouts
+
+    collected, seeds = collection_layouts(cfg.layouts)
+    if collected != task:
+        raise ValueError(f"--layouts {cfg.layouts} holds {collected} layouts, not {task}")
+    last = max(trial_indices(cfg))
+    if last >= len(seeds):
+        raise ValueError(
+            f"--layouts {cfg.layouts} has {len(seeds)} episodes (0..{len(seeds) - 1}); trial {last} has none"
+        )
+    return lambda k: {"seed": seeds[k]}
+
+
 def sim_reset_options(k: int, start: str, split: str = "eval") -> dict[str, Any]:
     """Reset options of fixed configuration ``k`` of ``split`` for the simulated robot (the validation
     split also draws its start poses from other seeds)."""
@@ -238,6 +257,7 @@ def evaluate_checkpoint(
     path = ck.resolve_checkpoint(Path(checkpoint))
     sim_task = get_task(task)  # unknown names fail here, listing the tasks
     trial_indices(cfg)  # a bad trial range or split fails before anything is loaded
+    reset_options = layout_reset_options(cfg, task) if cfg.layouts else None
     summary_in = ck.load_data_summary(path)
     check_trained_for(task, summary_in.get("tasks"), str(path))
     policy = load_policy(path)
@@ -264,7 +284,7 @@ def evaluate_checkpoint(
         acting, planner = plan_policy(policy, cfg.plan, robot, task)
         fn = ModelPolicy(acting, InferenceConfig())
         rows, records, videos = run_trials(
-            robot, fn, task, metric, cfg, progress=progress, policy_images=mcfg.use_images
+            robot, fn, task, metric, cfg, reset_options, progress=progress, policy_images=mcfg.use_images
         )
     finally:
         if planner is not None:

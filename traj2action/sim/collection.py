@@ -220,6 +220,26 @@ def _reset_time(env: SimEnv, frames: list[dict]) -> float:
     return RESET_BASE_S[env.embodiment] + RESET_PER_OBJECT_S[env.embodiment] * moved
 
 
+def collection_layouts(dataset_dir: str | Path) -> tuple[str, list[int]]:
+    """The task and the reset seed of every episode a simulated collection saved, in episode order:
+    ``SimEnv.reset(seed=...)`` with seed k restores episode k's layout and start pose, so a policy can be
+    scored on the layouts it was trained on (``traj2action eval --layouts``)."""
+    path = Path(dataset_dir) / COLLECTION_META
+    if not path.is_file():
+        raise RunError(f"{dataset_dir} is not a simulated collection: {COLLECTION_META} is missing")
+    record = read_json(path, "collection record")
+    settings, episodes = record["settings"], record["episodes"]
+    seeds = record.get("seeds")
+    if seeds is None and record["attempts"] == episodes:  # written before seeds were kept, none failed
+        seeds = np.random.SeedSequence(settings["seed"]).generate_state(episodes).tolist()
+    if seeds is None or len(seeds) != episodes:
+        raise RunError(
+            f"{path} does not say which seeds its {episodes} episodes were collected from "
+            f"({record['attempts']} attempts); collect it again to score on its layouts"
+        )
+    return settings["task"], [int(s) for s in seeds]
+
+
 def collect(
     task: str,
     embodiment: str = "robot",
@@ -298,7 +318,9 @@ def collect(
         # A kill between an episode's save and this record's update leaves episodes the record does not
         # count: their seeds are simulated again and skipped, not written twice.
         start, skip = record["attempts"], writer.num_episodes - record["episodes"]
+        kept = record.get("seeds")  # absent in a record written before they were kept
     else:
+        kept = []
         writer = DatasetWriter.create(
             out_dir,
             fps=fps,
@@ -320,6 +342,8 @@ def collect(
                 failures += 1
                 bar.set_postfix(failed=failures)
                 continue
+            if kept is not None:
+                kept.append(int(seeds[attempt]))
             if skip:
                 skip -= 1
             else:
@@ -337,6 +361,8 @@ def collect(
                 frames_total += len(rows)
                 bar.update(1)
             record = {"settings": settings, "episodes": saved, "attempts": attempt + 1}
+            if kept is not None:
+                record["seeds"] = kept[:saved]  # episode k's reset seed: its layout and start pose
             write_json_atomic(progress_path, record)
     finally:
         bar.close()
