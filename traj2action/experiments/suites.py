@@ -165,22 +165,15 @@ def _image_runs(scale: SuiteScale) -> list[RunSpec]:
     human = [_data("pwb", "human", for_task(scale, "pwb").human_demos, scale)]
     image = {"preset": scale.image_preset, "steps": scale.image_steps}
     rows = [
-        ("pwb_img_baseline", "baseline_pi0", "baseline", ()),
-        ("pwb_img_traj_human", "traj_expert_with_human", "traj2action", human),
-        ("pwb_img_naive", "naive_cotrain", "naive_cotrain", human),
+        ("pwb_img_baseline", "baseline_pi0", "baseline", (), ()),
+        ("pwb_img_traj_human", "traj_expert_with_human", "traj2action", human, ()),
+        ("pwb_img_naive", "naive_cotrain", "naive_cotrain", human, ()),
+        ("pwb_img_traj_plan", "traj_expert_plan_executed", "traj2action", human, PLAN_EXECUTED_OVERRIDES),
     ]
-    runs = [dataclasses.replace(_run(scale, n, lab, v, "pwb", robot, h), **image) for n, lab, v, h in rows]
-    plan = _run(
-        scale,
-        "pwb_img_traj_plan",
-        "traj_expert_plan_executed",
-        "traj2action",
-        "pwb",
-        robot,
-        human,
-        overrides=PLAN_EXECUTED_OVERRIDES,
-    )
-    return [*runs, dataclasses.replace(plan, **image)]
+    return [
+        dataclasses.replace(_run(scale, n, lab, v, "pwb", robot, h, overrides=o), **image)
+        for n, lab, v, h, o in rows
+    ]
 
 
 def _from_main(scale: SuiteScale, name: str, **fields) -> RunSpec:

@@ -220,6 +220,12 @@ def _reset_time(env: SimEnv, frames: list[dict]) -> float:
     return RESET_BASE_S[env.embodiment] + RESET_PER_OBJECT_S[env.embodiment] * moved
 
 
+def attempt_seeds(seed: int, attempts: int) -> np.ndarray:
+    """(attempts,) uint32: the reset seed of each attempt of a collection seeded ``seed`` (a prefix of a
+    longer draw, so a collection's first n seeds do not depend on how many attempts it allowed)."""
+    return np.random.SeedSequence(seed).generate_state(attempts)
+
+
 def collection_layouts(dataset_dir: str | Path) -> tuple[str, list[int]]:
     """The task and the reset seed of every episode a simulated collection saved, in episode order:
     ``SimEnv.reset(seed=...)`` with seed k restores episode k's layout and start pose, so a policy can be
@@ -231,7 +237,7 @@ def collection_layouts(dataset_dir: str | Path) -> tuple[str, list[int]]:
     settings, episodes = record["settings"], record["episodes"]
     seeds = record.get("seeds")
     if seeds is None and record["attempts"] == episodes:  # written before seeds were kept, none failed
-        seeds = np.random.SeedSequence(settings["seed"]).generate_state(episodes).tolist()
+        seeds = attempt_seeds(settings["seed"], episodes).tolist()
     if seeds is None or len(seeds) != episodes:
         raise RunError(
             f"{path} does not say which seeds its {episodes} episodes were collected from "
@@ -330,7 +336,7 @@ def collect(
             overwrite=overwrite,
         )
     camera_params = env.camera_parameters()
-    seeds = np.random.SeedSequence(seed).generate_state(max_attempts or 3 * episodes)
+    seeds = attempt_seeds(seed, max_attempts or 3 * episodes)
     saved, failures, frames_total, t0 = writer.num_episodes, 0, 0, time.perf_counter()
     bar = tqdm(total=episodes, initial=saved, desc=f"{task} {embodiment}", unit="demo", disable=not progress)
     try:
