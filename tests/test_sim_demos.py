@@ -155,6 +155,36 @@ def test_a_collection_names_the_seed_that_restores_each_episodes_layout(tmp_path
         collection_layouts(tmp_path)
 
 
+def test_a_collection_killed_after_its_last_save_resumes_to_a_complete_record(tmp_path, monkeypatch):
+    """Killed between the last episode's save and the record's update: ``--resume`` simulates that episode
+    again (skipping its write), so the record counts it and names its seed."""
+    from traj2action.data import DatasetWriter
+    from traj2action.sim.collection import collection_layouts
+
+    collect("pwb", "robot", 2, tmp_path / "straight", seed=0, image_size=16, progress=False)
+    real_save = DatasetWriter.save_episode
+    saves = []
+
+    def killed_after_last(self, *a, **k):
+        out = real_save(self, *a, **k)
+        saves.append(out)
+        if len(saves) == 2:
+            raise KeyboardInterrupt
+        return out
+
+    monkeypatch.setattr(DatasetWriter, "save_episode", killed_after_last)
+    with pytest.raises(KeyboardInterrupt):
+        collect("pwb", "robot", 2, tmp_path / "killed", seed=0, image_size=16, progress=False)
+    monkeypatch.undo()
+    assert (
+        collect("pwb", "robot", 2, tmp_path / "killed", seed=0, image_size=16, progress=False, resume=True)[
+            "episodes"
+        ]
+        == 2
+    )
+    assert collection_layouts(tmp_path / "killed") == collection_layouts(tmp_path / "straight")
+
+
 def test_collect_human_reads_back(tmp_path):
     from traj2action.data import Dataset
 

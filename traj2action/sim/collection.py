@@ -341,7 +341,7 @@ def collect(
     bar = tqdm(total=episodes, initial=saved, desc=f"{task} {embodiment}", unit="demo", disable=not progress)
     try:
         for attempt in range(start, len(seeds)):
-            if saved >= episodes:
+            if saved >= episodes and not skip:
                 break
             frames, grips, info = _run_episode(env, int(seeds[attempt]), tray, push, reach, after_success)
             if not info["success"]:
@@ -366,9 +366,11 @@ def collect(
                 saved += 1
                 frames_total += len(rows)
                 bar.update(1)
+            if skip:  # the record advances only past episodes it can count, seeds and all
+                continue
             record = {"settings": settings, "episodes": saved, "attempts": attempt + 1}
             if kept is not None:
-                record["seeds"] = kept[:saved]  # episode k's reset seed: its layout and start pose
+                record["seeds"] = kept  # episode k's reset seed: its layout and start pose
             write_json_atomic(progress_path, record)
     finally:
         bar.close()
