@@ -155,24 +155,31 @@ def test_a_collection_names_the_seed_that_restores_each_episodes_layout(tmp_path
         collection_layouts(tmp_path)
 
 
-def test_a_collection_killed_after_its_last_save_resumes_to_a_complete_record(tmp_path, monkeypatch):
-    """Killed between the last episode's save and the record's update: ``--resume`` simulates that episode
-    again (skipping its write), so the record counts it and names its seed."""
+def _kill_after_saves(monkeypatch, n: int) -> None:
+    """Make the n-th ``DatasetWriter.save_episode`` raise KeyboardInterrupt once it has saved (a kill
+    between an episode's save and the collection record's update)."""
     from traj2action.data import DatasetWriter
-    from traj2action.sim.collection import collection_layouts
 
-    collect("pwb", "robot", 2, tmp_path / "straight", seed=0, image_size=16, progress=False)
     real_save = DatasetWriter.save_episode
     saves = []
 
-    def killed_after_last(self, *a, **k):
+    def killed(self, *a, **k):
         out = real_save(self, *a, **k)
         saves.append(out)
-        if len(saves) == 2:
+        if len(saves) == n:
             raise KeyboardInterrupt
         return out
 
-    monkeypatch.setattr(DatasetWriter, "save_episode", killed_after_last)
+    monkeypatch.setattr(DatasetWriter, "save_episode", killed)
+
+
+def test_a_collection_killed_after_its_last_save_resumes_to_a_complete_record(tmp_path, monkeypatch):
+    """Killed between the last episode's save and the record's update: ``--resume`` simulates that episode
+    again (skipping its write), so the record counts it and names its seed."""
+    from traj2action.sim.collection import collection_layouts
+
+    collect("pwb", "robot", 2, tmp_path / "straight", seed=0, image_size=16, progress=False)
+    _kill_after_saves(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):
         collect("pwb", "robot", 2, tmp_path / "killed", seed=0, image_size=16, progress=False)
     monkeypatch.undo()
@@ -239,22 +246,12 @@ def test_cli_view_and_replay(tmp_path):
 def test_a_killed_collection_resumes_to_the_dataset_an_uninterrupted_one_writes(tmp_path, monkeypatch):
     """``sim collect`` killed after its second episode (before its record was updated), then ``--resume``:
     the same episodes as one straight run; a stale temporary video is removed; other settings refused."""
-    from traj2action.data import Dataset, DatasetWriter
+    from traj2action.data import Dataset
     from traj2action.errors import RunError
 
     straight = tmp_path / "straight"
     collect("pwb", "robot", 3, straight, seed=0, image_size=16, progress=False)
-    real_save = DatasetWriter.save_episode
-    saves = []
-
-    def killed_after_second(self, *a, **k):
-        out = real_save(self, *a, **k)
-        saves.append(out)
-        if len(saves) == 2:
-            raise KeyboardInterrupt
-        return out
-
-    monkeypatch.setattr(DatasetWriter, "save_episode", killed_after_second)
+    _kill_after_saves(monkeypatch, 2)
     killed = tmp_path / "killed"
     with pytest.raises(KeyboardInterrupt):
         collect("pwb", "robot", 3, killed, seed=0, image_size=16, progress=False)
