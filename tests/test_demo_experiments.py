@@ -9,14 +9,14 @@ from traj2action.errors import RunError
 from traj2action.experiments.demo import SCALES as DEMO_SCALES
 from traj2action.experiments.pipeline import PLAN_EXECUTED_OVERRIDES, run_sim_version
 from traj2action.experiments.runner import run_suite, update_results_md
-from traj2action.experiments.suites import SCALES, SUITES, blue_tray_configs, suite_runs
+from traj2action.experiments.suites import PLAN_BLIND_OVERRIDES, SCALES, SUITES, blue_tray_configs, suite_runs
 
 
 def test_suite_definitions():
     main = [s for s in suite_runs("main", "cpu") if s.seed == 0]
-    assert len(main) == 24 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
-    image = {s.name: s for s in main if s.preset == "sim"}  # PWB from images: its own four variants
-    assert len(image) == 4
+    assert len(main) == 25 and {s.eval_task for s in main} == {"pwb", "ptt", "srp", "spc"}
+    image = {s.name: s for s in main if s.preset == "sim"}  # PWB from images: its own variants and control
+    assert len(image) == 5
     assert {s.variant for s in image.values()} == {"baseline", "traj2action", "naive_cotrain"}
     assert image["pwb_img_baseline"].robot[0].episodes == 30
     assert image["pwb_img_naive"].human[0].episodes == 120  # PWB's human set, as the state rows
@@ -33,6 +33,12 @@ def test_suite_definitions():
         assert (
             dataclasses.replace(plan, name=paper.name, label=paper.label, overrides=paper.overrides) == paper
         )
+    paper, blind = image["pwb_img_traj_human"], image["pwb_img_traj_blind"]
+    assert blind.overrides == (
+        *paper.overrides,
+        *PLAN_BLIND_OVERRIDES,
+    )  # the control differs in the mask only
+    assert dataclasses.replace(blind, name=paper.name, label=paper.label, overrides=paper.overrides) == paper
     assert set(DEMO_SCALES["default"].traj_overrides) < set(PLAN_EXECUTED_OVERRIDES)  # the demo's setting
     fps = suite_runs("fps", "cpu")  # one seed: not a suite the issue asks seeds of
     assert {dict(s.tags)["human_fps"] for s in fps} == {30, 15, 10} and len(fps) == 9

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from traj2action import constants as C
-from traj2action.config import override
+from traj2action.config import ConfigError, override
 from traj2action.model import MODEL_PRESETS, build_policy, synthetic_batch, unit_stats
 from traj2action.model.masks import S_TRAJ, A, P, S, T, attention_mask, block_table, positions
 
@@ -41,6 +41,36 @@ def test_public_implementation_option_lets_robot_state_see_trajectory_state():
     assert not table[A, S_TRAJ]
     both = block_table(True, action_attends_trajectory_state=True)
     assert both[A, S_TRAJ] and both[S, S_TRAJ] and (both ^ block_table()).sum() == 2
+
+
+def test_blind_action_option_cuts_only_the_plan_from_the_action_side():
+    table = block_table(action_attends_trajectory=False)
+    assert not table[S, T] and not table[A, T]
+    assert (table ^ block_table()).sum() == 2  # T still sees P and S'; S and A still see P, S, A
+
+
+@pytest.mark.parametrize("kernel", ["stacked", "reference"])
+def test_a_blind_action_expert_samples_the_same_actions_whatever_the_plan(kernel):
+    """The control of docs/results.md: with action_attends_trajectory off, the action chunk does not move
+    when the trajectory's noise (hence the plan) does, through both cached denoising kernels, while the
+    plan does move; with the option on, the actions move with it."""
+    same_actions = {}
+    for blind in (True, False):
+        policy, cfg = _policy(action_attends_trajectory=not blind, denoise_kernel=kernel)
+        obs = synthetic_batch(cfg, 2)
+        g = torch.Generator().manual_seed(1)
+        act = torch.randn(2, cfg.chunk, cfg.max_action_dim, generator=g)
+        plans = [torch.randn(2, cfg.chunk, cfg.max_trajectory_dim, generator=g) for _ in range(2)]
+        with torch.no_grad():
+            out = [policy.sample(obs, noise={"action": act, "trajectory": p}) for p in plans]
+        assert not torch.allclose(out[0]["trajectory"], out[1]["trajectory"], atol=1e-3)
+        same_actions[blind] = torch.allclose(out[0]["action"], out[1]["action"], atol=1e-6)
+    assert same_actions == {True: True, False: False}
+
+
+def test_blind_action_option_needs_a_trajectory_expert():
+    with pytest.raises(ConfigError, match="action_attends_trajectory"):
+        _policy("baseline", action_attends_trajectory=False)
 
 
 def test_random_mask_removes_prefix_from_action_rows_of_chosen_samples_only():

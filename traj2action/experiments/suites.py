@@ -156,11 +156,17 @@ def suite_main(scale: SuiteScale) -> list[RunSpec]:
     return runs + _image_runs(scale)
 
 
+# The control beside the image rows: the with-human run whose action expert never attends the plan, so
+# traj_human minus it is what the plan adds, and it minus naive what the trajectory expert's training of
+# the shared VLM adds (ModelConfig.action_attends_trajectory).
+PLAN_BLIND_OVERRIDES = ("model.action_attends_trajectory=false",)
+
+
 def _image_runs(scale: SuiteScale) -> list[RunSpec]:
     """PWB from images (the paper's observation) beside the state-based suite: on the state proxy the prefix
     hands the action expert exact object poses, so only here can a plan carry what the observation lacks.
     The scale's default robot demos (not PWB's own: from images the baseline needs more) beside PWB's human
-    set."""
+    set; the plan-blind control only here, where a plan could matter."""
     robot = [_data("pwb", "robot", scale.robot_demos, scale)]
     human = [_data("pwb", "human", for_task(scale, "pwb").human_demos, scale)]
     image = {"preset": scale.image_preset, "steps": scale.image_steps}
@@ -169,6 +175,7 @@ def _image_runs(scale: SuiteScale) -> list[RunSpec]:
         ("pwb_img_traj_human", "traj_expert_with_human", "traj2action", human, ()),
         ("pwb_img_naive", "naive_cotrain", "naive_cotrain", human, ()),
         ("pwb_img_traj_plan", "traj_expert_plan_executed", "traj2action", human, PLAN_EXECUTED_OVERRIDES),
+        ("pwb_img_traj_blind", "traj_expert_plan_blind", "traj2action", human, PLAN_BLIND_OVERRIDES),
     ]
     return [
         dataclasses.replace(_run(scale, n, lab, v, "pwb", robot, h, overrides=o), **image)

@@ -99,6 +99,10 @@ class ModelConfig:
     mask_per_batch: bool = False
     robot_state_attends_trajectory_state: bool = False
     action_attends_trajectory_state: bool = False
+    # Control, on by default: off, S and A never attend the trajectory tokens, so the trajectory expert still
+    # shares the VLM and trains it through its loss but hands the action expert no plan. traj2action with
+    # it on minus with it off is what the plan itself adds (docs/results.md, twentieth session).
+    action_attends_trajectory: bool = True
     # Loss. L = trajectory_loss_weight * L_traj + action_loss_weight * L_action (the public code's 32-dim
     # padded mean comes to about 3:7). Padded steps (a chunk past the episode end, holding still) are
     # supervised unless loss_on_padding is off: the action expert sees the plan's padded points in training
@@ -195,6 +199,10 @@ class ModelConfig:
         if self.plan_positions and not self.has_trajectory_expert:
             raise ConfigError(
                 f"plan_positions needs a trajectory expert's plan; variant {self.variant!r} has none"
+            )
+        if not self.action_attends_trajectory and not self.has_trajectory_expert:
+            raise ConfigError(
+                f"action_attends_trajectory=false needs a trajectory expert; variant {self.variant!r} has none"
             )
         if self.trajectory_frame not in TRAJECTORY_FRAMES:
             raise ConfigError(

@@ -27,12 +27,16 @@ BLOCK_TABLE = torch.tensor(
 
 
 def block_table(
-    robot_state_attends_trajectory_state: bool = False, action_attends_trajectory_state: bool = False
+    robot_state_attends_trajectory_state: bool = False,
+    action_attends_trajectory_state: bool = False,
+    action_attends_trajectory: bool = True,
 ) -> Tensor:
-    """(5, 5) bool; the options reproduce the public implementation, where S and A also see S'."""
+    """(5, 5) bool. The first two options reproduce the public implementation, where S and A also see S';
+    the third, off, is a control: S and A never see T, so the action expert is blind to the plan."""
     table = BLOCK_TABLE.clone()
     table[S, S_TRAJ] = robot_state_attends_trajectory_state
     table[A, S_TRAJ] = action_attends_trajectory_state
+    table[S, T] = table[A, T] = action_attends_trajectory
     return table
 
 

@@ -89,7 +89,9 @@ class Traj2ActionPolicy(nn.Module):
         if cfg.has_trajectory_expert:
             self.trajectory_head = FlowHead(cfg.max_trajectory_dim, cfg.max_trajectory_dim, w_exp, *periods)
         self.table = block_table(
-            cfg.robot_state_attends_trajectory_state, cfg.action_attends_trajectory_state
+            cfg.robot_state_attends_trajectory_state,
+            cfg.action_attends_trajectory_state,
+            cfg.action_attends_trajectory,
         )
         init_weights(self)
 
