@@ -155,6 +155,7 @@ def test_a_shared_run_is_trained_once_in_mains_folder(tmp_path):
     assert (run / "run.json").stat().st_mtime_ns == stamp  # main found it finished: not retrained
     assert again["rows"][0]["score"] == first["rows"][0]["score"]
     assert first["rows"][0]["human_demos"] == 0 and first["rows"][0]["label"] == "human_0"
+    assert first["rows"][0]["precision"] == json.loads((run / "run.json").read_text())["mixed_precision"]
 
 
 def test_mains_plan_executed_row_evaluates_its_checkpoint_moving_along_the_plan(tmp_path):

@@ -234,6 +234,7 @@ def result_row(run_dir: Path, spec: RunSpec, report: dict[str, Any]) -> dict[str
         "human_demos": data.get("human_episodes"),
         "steps": info.get("step"),
         "seed": info.get("seed"),
+        "precision": info.get("mixed_precision"),  # as resolved on the machine that trained it ("no": fp32)
         "train_min": round(info.get("wall_s", 0.0) / 60, 2),
         "eval_min": round(report.get("wall_s", 0.0) / 60, 2),
         "metric": s["metric"],
