@@ -33,11 +33,9 @@ def test_suite_definitions():
         assert (
             dataclasses.replace(plan, name=paper.name, label=paper.label, overrides=paper.overrides) == paper
         )
+    # The plan-blind control: the paper's image run but for the mask option.
     paper, blind = image["pwb_img_traj_human"], image["pwb_img_traj_blind"]
-    assert blind.overrides == (
-        *paper.overrides,
-        *PLAN_BLIND_OVERRIDES,
-    )  # the control differs in the mask only
+    assert blind.overrides == (*paper.overrides, *PLAN_BLIND_OVERRIDES)
     assert dataclasses.replace(blind, name=paper.name, label=paper.label, overrides=paper.overrides) == paper
     assert set(DEMO_SCALES["default"].traj_overrides) < set(PLAN_EXECUTED_OVERRIDES)  # the demo's setting
     fps = suite_runs("fps", "cpu")  # one seed: not a suite the issue asks seeds of
