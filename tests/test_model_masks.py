@@ -71,6 +71,26 @@ def test_a_blind_action_expert_samples_the_same_actions_whatever_the_plan(kernel
 def test_blind_action_option_needs_a_trajectory_expert():
     with pytest.raises(ConfigError, match="action_attends_trajectory"):
         _policy("baseline", action_attends_trajectory=False)
+    with pytest.raises(ConfigError, match="action_attends_prefix"):
+        _policy("baseline", action_attends_prefix=False)
+    with pytest.raises(ConfigError, match="both be false"):
+        _policy(action_attends_trajectory=False, action_attends_prefix=False)
+
+
+def test_prefix_blind_option_cuts_the_prefix_from_the_action_side_at_sampling_too():
+    """Unlike the training-time prefix drop, the cut holds in eval: on one layer (where T carries no P
+    yet) the action velocity does not move with the images, while the plan's does."""
+    table = block_table(action_attends_prefix=False)
+    assert not table[S, P] and not table[A, P] and (table ^ block_table()).sum() == 2
+    policy, cfg = _policy(action_attends_prefix=False, **ONE_LAYER)
+    obs = synthetic_batch(cfg, 2)
+    x_act, x_traj, t = _noisy(cfg, 2)
+    key = C.IMAGE_PREFIX + cfg.cameras[0]
+    moved = dict(obs, **{key: obs[key].flip(0)})
+    with torch.no_grad():
+        (v_act, v_traj), (v_act2, v_traj2) = (policy.velocity(o, x_act, x_traj, t) for o in (obs, moved))
+    assert torch.allclose(v_act2, v_act, atol=1e-6)
+    assert not torch.allclose(v_traj2, v_traj, atol=1e-3)
 
 
 def test_random_mask_removes_prefix_from_action_rows_of_chosen_samples_only():

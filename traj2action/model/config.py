@@ -103,6 +103,10 @@ class ModelConfig:
     # shares the VLM and trains it through its loss but hands the action expert no plan. traj2action with
     # it on minus with it off is what the plan itself adds (docs/results.md, twentieth session).
     action_attends_trajectory: bool = True
+    # Study, on by default: off, S and A never attend the prefix, in training and at sampling alike (a
+    # traj_to_action_mask_prob near 1 is not this: that mask is training-only), so every scene fact reaches
+    # the actions through the trajectory expert and human data can help the robot only through the plan.
+    action_attends_prefix: bool = True
     # Loss. L = trajectory_loss_weight * L_traj + action_loss_weight * L_action (the public code's 32-dim
     # padded mean comes to about 3:7). Padded steps (a chunk past the episode end, holding still) are
     # supervised unless loss_on_padding is off: the action expert sees the plan's padded points in training
@@ -200,10 +204,13 @@ class ModelConfig:
             raise ConfigError(
                 f"plan_positions needs a trajectory expert's plan; variant {self.variant!r} has none"
             )
-        if not self.action_attends_trajectory and not self.has_trajectory_expert:
-            raise ConfigError(
-                f"action_attends_trajectory=false needs a trajectory expert; variant {self.variant!r} has none"
-            )
+        for name in ("action_attends_trajectory", "action_attends_prefix"):
+            if not getattr(self, name) and not self.has_trajectory_expert:
+                raise ConfigError(
+                    f"{name}=false needs a trajectory expert; variant {self.variant!r} has none"
+                )
+        if not (self.action_attends_trajectory or self.action_attends_prefix):
+            raise ConfigError("action_attends_trajectory and action_attends_prefix cannot both be false")
         if self.trajectory_frame not in TRAJECTORY_FRAMES:
             raise ConfigError(
                 f"trajectory_frame must be one of {TRAJECTORY_FRAMES}, got {self.trajectory_frame!r}"

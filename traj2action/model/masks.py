@@ -30,13 +30,16 @@ def block_table(
     robot_state_attends_trajectory_state: bool = False,
     action_attends_trajectory_state: bool = False,
     action_attends_trajectory: bool = True,
+    action_attends_prefix: bool = True,
 ) -> Tensor:
     """(5, 5) bool. The first two options reproduce the public implementation, where S and A also see S';
-    the third, off, is a control: S and A never see T, so the action expert is blind to the plan."""
+    the third, off, is a control: S and A never see T, so the action expert is blind to the plan; the
+    fourth, off, a study: S and A never see P, so the scene reaches the actions only through the plan."""
     table = BLOCK_TABLE.clone()
     table[S, S_TRAJ] = robot_state_attends_trajectory_state
     table[A, S_TRAJ] = action_attends_trajectory_state
     table[S, T] = table[A, T] = action_attends_trajectory
+    table[S, P] = table[A, P] = action_attends_prefix
     return table
 
 

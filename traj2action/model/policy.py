@@ -92,6 +92,7 @@ class Traj2ActionPolicy(nn.Module):
             cfg.robot_state_attends_trajectory_state,
             cfg.action_attends_trajectory_state,
             cfg.action_attends_trajectory,
+            cfg.action_attends_prefix,
         )
         init_weights(self)
 
