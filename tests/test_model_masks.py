@@ -68,7 +68,7 @@ def test_a_blind_action_expert_samples_the_same_actions_whatever_the_plan(kernel
     assert same_actions == {True: True, False: False}
 
 
-def test_blind_action_option_needs_a_trajectory_expert():
+def test_action_side_cuts_need_a_trajectory_expert_and_leave_the_actions_an_input():
     with pytest.raises(ConfigError, match="action_attends_trajectory"):
         _policy("baseline", action_attends_trajectory=False)
     with pytest.raises(ConfigError, match="action_attends_prefix"):
@@ -91,6 +91,16 @@ def test_prefix_blind_option_cuts_the_prefix_from_the_action_side_at_sampling_to
         (v_act, v_traj), (v_act2, v_traj2) = (policy.velocity(o, x_act, x_traj, t) for o in (obs, moved))
     assert torch.allclose(v_act2, v_act, atol=1e-6)
     assert not torch.allclose(v_traj2, v_traj, atol=1e-3)
+    # The cached denoising kernels (what sampling runs) keep the cut: they agree with the uncached forward.
+    noise = {"action": x_act, "trajectory": x_traj}
+    with torch.no_grad():
+        uncached = policy.sample(obs, noise=noise, use_cache=False)
+        for kernel in ("stacked", "reference"):
+            cached = _policy(action_attends_prefix=False, denoise_kernel=kernel, **ONE_LAYER)[0].sample(
+                obs, noise=noise
+            )
+            for k in uncached:
+                assert torch.allclose(cached[k], uncached[k], atol=1e-5), (kernel, k)
 
 
 def test_random_mask_removes_prefix_from_action_rows_of_chosen_samples_only():
