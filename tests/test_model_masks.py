@@ -75,6 +75,9 @@ def test_action_side_cuts_need_a_trajectory_expert_and_leave_the_actions_an_inpu
         _policy("baseline", action_attends_prefix=False)
     with pytest.raises(ConfigError, match="both be false"):
         _policy(action_attends_trajectory=False, action_attends_prefix=False)
+    with pytest.raises(ConfigError, match="action_attends_prefix=false"):
+        _policy(traj_to_action_mask_prob=1.0)
+    _policy(traj_to_action_mask_prob=1.0, action_attends_prefix=False)
 
 
 def test_prefix_blind_option_cuts_the_prefix_from_the_action_side_at_sampling_too():

@@ -194,6 +194,12 @@ class ModelConfig:
             raise ConfigError("trajectory_dim exceeds max_trajectory_dim")
         if not 0.0 <= self.traj_to_action_mask_prob <= 1.0:
             raise ConfigError("traj_to_action_mask_prob must be in [0, 1]")
+        if self.traj_to_action_mask_prob == 1.0 and self.action_attends_prefix:
+            raise ConfigError(
+                "traj_to_action_mask_prob=1 drops the prefix from every training row but never at "
+                "sampling, so the action expert would first see the prefix when it acts; for an action "
+                "side that never reads the prefix set action_attends_prefix=false"
+            )
         if self.human_action_labels and not self.learns_from_human_data:
             raise ConfigError(
                 f"human_action_labels needs a variant that trains on human rows, not {self.variant!r}"
