@@ -220,14 +220,24 @@ def test_a_suite_run_in_parts_keeps_every_recorded_row_and_retires_stale_ones(tm
     with pytest.raises(RunError, match=r"zero-shot\.json: results record is not valid JSON"):
         run_suite("zero-shot", tmp_path / "b", "tiny", only=["zs_baseline"], results_md=md, progress=False)
     assert record.read_text() == '{"rows": ['  # nothing is rewritten over a damaged record
+    record.write_text('{"rows": [], "other_rows": {}}')
+    with pytest.raises(RunError, match="list of row objects under 'other_rows'"):
+        run_suite("zero-shot", tmp_path / "b", "tiny", only=["zs_baseline"], results_md=md, progress=False)
 
 
 def test_a_suite_run_in_parts_without_docs_keeps_every_part_in_its_results_json(tmp_path):
+    """Rows of a run this definition of the suite does not name (written by a newer one, e.g. a part started
+    after an upgrade) are kept as they are, and not shown."""
+    later = {"run": "zs_added_later", "score": 0.5, "spec": {"name": "zs_added_later"}}
+    (tmp_path / "zero-shot").mkdir()
+    (tmp_path / "zero-shot" / "results.json").write_text(json.dumps({"rows": [later]}))
     run_suite("zero-shot", tmp_path, "tiny", only=["zs_traj_human"], progress=False)
     run_suite("zero-shot", tmp_path, "tiny", only=["zs_baseline"], progress=False)
     saved = json.loads((tmp_path / "zero-shot" / "results.json").read_text())
     assert [r["run"] for r in saved["rows"]] == ["zs_baseline", "zs_traj_human"]
-    assert "zs_traj_human" in (tmp_path / "zero-shot" / "table.md").read_text()
+    assert saved["other_rows"] == [later]
+    table = (tmp_path / "zero-shot" / "table.md").read_text()
+    assert "zs_traj_human" in table and "zs_added_later" not in table
 
 
 def test_a_change_to_the_hand_retires_the_rows_of_runs_on_human_data_only(tmp_path):

@@ -364,25 +364,42 @@ def scale_summary(specs: list[RunSpec]) -> str:
     return f"{'; '.join(parts)}; {trials} trials per run; training seeds {seeds}"
 
 
+def _record_rows(path: Path) -> list[dict[str, Any]]:
+    """Every row of the record at ``path``: its suite's (``rows``) and those of runs the suite that wrote it
+    did not name (``other_rows``)."""
+    if not Path(path).is_file():
+        return []
+    record = read_json_object(path, "results record", RunError)
+    rows = record.get("rows")
+    others = record.get("other_rows", [])
+    for key, value in (("rows", rows), ("other_rows", others)):
+        if not isinstance(value, list) or not all(isinstance(r, dict) for r in value):
+            raise RunError(f"{path}: a results record needs a list of row objects under {key!r}")
+    return rows + others
+
+
 def recorded_rows(path: Path, specs: list[RunSpec]) -> dict[str, dict[str, Any]]:
     """The rows of the record at ``path`` that still describe one of ``specs``, by run name: same spec and
     same simulation version (a changed suite or simulation retires a row instead of mixing it in), each with
     its spec as the suite's now."""
-    if not Path(path).is_file():
-        return {}
-    rows = read_json_object(path, "results record", RunError).get("rows")
-    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
-        raise RunError(f"{path}: a results record needs a list of row objects under 'rows'")
     current = {s.name: json.loads(json.dumps(dataclasses.asdict(s))) for s in specs}
     version = {s.name: run_sim_version(s) for s in specs}
     kept = {}
-    for r in rows:
+    for r in _record_rows(path):
         run, spec = r.get("run"), r.get("spec")
         if run not in current or r.get("sim_version") != version[run] or not isinstance(spec, dict):
             continue
         if current[run] == _with_defaults(spec, RunSpec):
             kept[run] = {**r, "spec": current[run]}  # as the suite writes it now (cells compare specs)
     return kept
+
+
+def unnamed_rows(path: Path, specs: list[RunSpec]) -> list[dict[str, Any]]:
+    """The rows of the record at ``path`` whose run none of ``specs`` names: kept as they are, unshown, so
+    that a part run by an older or newer definition of the suite (a process started before an upgrade)
+    does not drop the rows of runs it does not know."""
+    names = {s.name for s in specs}
+    return [r for r in _record_rows(path) if r.get("run") not in names]
 
 
 def _with_defaults(recorded: dict[str, Any], cls: type) -> dict[str, Any]:
@@ -467,8 +484,16 @@ def run_suite(
     recorded = {} if record is None else recorded_rows(record, every)
     recorded.update(recorded_rows(out / "results.json", every))
     rows = [fresh.get(s.name) or recorded[s.name] for s in every if s.name in fresh or s.name in recorded]
+    unnamed = {r.get("run"): r for p in (out / "results.json", record) if p for r in unnamed_rows(p, every)}
+    others = {"other_rows": list(unnamed.values())} if unnamed else {}
     shown = compared_cells(rows)
-    result = {"suite": suite, "scale": scale, "scale_settings": SCALES[scale].__dict__, "rows": rows}
+    result = {
+        "suite": suite,
+        "scale": scale,
+        "scale_settings": SCALES[scale].__dict__,
+        "rows": rows,
+        **others,
+    }
     result.update(cells=shown, wall_s=time.monotonic() - t0)
     out.mkdir(parents=True, exist_ok=True)  # a suite whose runs are all shared has no folder of its own yet
     write_json_atomic(out / "results.json", json.loads(json.dumps(result, default=str)))
@@ -491,7 +516,8 @@ def run_suite(
         figure.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(out / "plot.png", figure)
         write_json_atomic(
-            record, json.loads(json.dumps({"suite": suite, "scale": scale, "rows": rows}, default=str))
+            record,
+            json.loads(json.dumps({"suite": suite, "scale": scale, "rows": rows, **others}, default=str)),
         )
         body = (
             f"## {suite}\n\nScale `{scale}`: {scale_summary(every)}. Scores in percent with 95% intervals (Wilson for "
