@@ -357,6 +357,27 @@ def test_cli_refuses_a_run_dir_of_another_command_without_a_traceback(tmp_path, 
     assert (run / "run.json").read_text() == '{"command": "traj2action train --steps 1"}'  # left as it was
 
 
+def test_cli_lists_a_suites_runs_with_their_recorded_scores_and_names_the_missing_ones(tmp_path, capsys):
+    from traj2action.cli.main import main
+
+    specs = suite_runs("zero-shot", "tiny")
+    spec = json.loads(json.dumps(dataclasses.asdict(specs[0])))
+    row = {"run": specs[0].name, "score": 0.4, "spec": spec, "sim_version": run_sim_version(specs[0])}
+    (tmp_path / "docs" / "results").mkdir(parents=True)
+    (tmp_path / "docs" / "results" / "zero-shot.json").write_text(json.dumps({"rows": [row]}))
+    common = ["experiment", "zero-shot", "--scale", "tiny", "--out", str(tmp_path / "out")]
+    common += ["--results-md", str(tmp_path / "docs" / "results.md")]
+    assert main([*common, "--list"]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert listed[0].split()[:2] == [specs[0].name, "40.0"]
+    assert [line.split()[1] for line in listed[1:-1]] == ["-"] * (len(specs) - 1)
+    assert listed[-1].startswith(f"1 of {len(specs)} runs recorded")
+    assert main([*common, "--missing"]) == 0
+    assert capsys.readouterr().out.split() == [s.name for s in specs[1:]]
+    assert main([*common, "--missing", "--no-docs"]) == 0  # the output folder alone records nothing
+    assert capsys.readouterr().out.split() == [s.name for s in specs]
+
+
 def _row(score, run="r", seed=0, **tags):
     base = {"run": run, "label": run.removesuffix("_s1"), "variant": "baseline", "task": "pwb", "seed": seed}
     base.update(robot_demos=30, score=score, ci95=[score / 2, 1.0], trials=2, metric="success_rate")

@@ -2,7 +2,8 @@
 
 Suites: select (choose the scale on validation configurations), main, scaling, substitution, fps,
 zero-shot, fidelity. Finished runs are skipped and unfinished ones resumed,
-so a suite can be completed over several sittings; ``--only`` runs a subset, ``--list`` shows the runs.
+so a suite can be completed over several sittings; ``--only`` runs a subset, ``--list`` shows the runs
+with their recorded scores, ``--missing`` names those not yet recorded.
 The docs section is made from the rows recorded in ``docs/results/NAME.json`` and this call's: a part run
 with ``--only`` adds its rows to those of earlier parts (rows whose run changed are retired).
 ``--workers N`` (a local Ray) or ``--address`` (a cluster) runs the independent runs in parallel, each
@@ -33,25 +34,45 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--no-docs", action="store_true", help="do not touch docs/results.md or the suite's record beside it"
     )
-    p.add_argument("--list", action="store_true", help="list the suite's runs and exit")
+    p.add_argument(
+        "--list", action="store_true", help="list the suite's runs, each with its recorded score, and exit"
+    )
+    p.add_argument(
+        "--missing",
+        action="store_true",
+        help="print the names of the runs with no recorded row, one a line (for --only), and exit",
+    )
     p.add_argument("--no-progress", action="store_true")
     add_engine_arguments(p, "run", default="serial")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from traj2action.experiments.runner import run_suite
+    from traj2action.experiments.runner import recorded_rows, run_suite
     from traj2action.experiments.suites import suite_runs
 
-    if args.list:
-        for spec in suite_runs(args.name, args.scale):
+    if args.list or args.missing:
+        specs = suite_runs(args.name, args.scale)
+        # The rows a run of the suite would keep: its output folder's and, unless --no-docs, the record's.
+        recorded = recorded_rows(args.out / args.name / "results.json", specs)
+        if not args.no_docs:
+            recorded.update(recorded_rows(args.results_md.parent / "results" / f"{args.name}.json", specs))
+        for spec in specs:
+            if args.missing:
+                if spec.name not in recorded:
+                    print(spec.name)
+                continue
             human = sum(d.episodes for d in spec.human)
             robot = sum(d.episodes for d in spec.robot)
             shared = f" (run of {spec.shared_with})" if spec.shared_with else ""
+            row = recorded.get(spec.name)
+            status = f"{100 * row['score']:5.1f}" if row else "    -"
             print(
-                f"{spec.name:<24} {spec.variant:<14} {spec.eval_task} robot={robot} human={human} "
+                f"{spec.name:<24} {status} {spec.variant:<14} {spec.eval_task} robot={robot} human={human} "
                 f"{spec.overrides}{shared}"
             )
+        if args.list:
+            print(f"{len(recorded)} of {len(specs)} runs recorded (score in percent; - not yet)")
         return 0
     result = run_suite(
         args.name,
