@@ -48,15 +48,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from traj2action.experiments.runner import recorded_rows, run_suite
+    from traj2action.experiments.runner import run_suite, suite_recorded_rows
     from traj2action.experiments.suites import suite_runs
 
     if args.list or args.missing:
         specs = suite_runs(args.name, args.scale)
-        # The rows a run of the suite would keep: its output folder's and, unless --no-docs, the record's.
-        recorded = recorded_rows(args.out / args.name / "results.json", specs)
-        if not args.no_docs:
-            recorded.update(recorded_rows(args.results_md.parent / "results" / f"{args.name}.json", specs))
+        docs = None if args.no_docs else args.results_md
+        recorded = suite_recorded_rows(args.name, args.out / args.name, docs, specs)[0]
         for spec in specs:
             if args.missing:
                 if spec.name not in recorded:

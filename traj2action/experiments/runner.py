@@ -382,24 +382,49 @@ def recorded_rows(path: Path, specs: list[RunSpec]) -> dict[str, dict[str, Any]]
     """The rows of the record at ``path`` that still describe one of ``specs``, by run name: same spec and
     same simulation version (a changed suite or simulation retires a row instead of mixing it in), each with
     its spec as the suite's now."""
+    return _split_rows(_record_rows(path), specs)[0]
+
+
+def _split_rows(
+    rows: list[dict[str, Any]], specs: list[RunSpec]
+) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """``rows`` by run name: those that still describe one of ``specs`` (``recorded_rows``), and those of
+    runs none of ``specs`` names, kept as they are."""
     current = {s.name: json.loads(json.dumps(dataclasses.asdict(s))) for s in specs}
     version = {s.name: run_sim_version(s) for s in specs}
-    kept = {}
-    for r in _record_rows(path):
+    kept, unnamed = {}, {}
+    for r in rows:
         run, spec = r.get("run"), r.get("spec")
-        if run not in current or r.get("sim_version") != version[run] or not isinstance(spec, dict):
-            continue
-        if current[run] == _with_defaults(spec, RunSpec):
+        if run not in current:
+            unnamed[run] = r
+        elif (
+            r.get("sim_version") == version[run]
+            and isinstance(spec, dict)
+            and current[run] == _with_defaults(spec, RunSpec)
+        ):
             kept[run] = {**r, "spec": current[run]}  # as the suite writes it now (cells compare specs)
-    return kept
+    return kept, unnamed
 
 
-def unnamed_rows(path: Path, specs: list[RunSpec]) -> list[dict[str, Any]]:
-    """The rows of the record at ``path`` whose run none of ``specs`` names: kept as they are, unshown, so
-    that a part run by an older or newer definition of the suite (a process started before an upgrade)
-    does not drop the rows of runs it does not know."""
-    names = {s.name for s in specs}
-    return [r for r in _record_rows(path) if r.get("run") not in names]
+def suite_record(results_md: Path | None, suite: str) -> Path | None:
+    """The suite's record beside the docs (``docs/results/<suite>.json``), or None without docs."""
+    return None if results_md is None else Path(results_md).parent / "results" / f"{suite}.json"
+
+
+def suite_recorded_rows(
+    suite: str, out: Path, results_md: Path | None, specs: list[RunSpec]
+) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """The rows recorded for the suite's runs (``specs``) in its record and its output folder's
+    ``results.json`` (the latter's win), and those of runs the suite does not name: kept as they are,
+    unshown, so that a part run by an older or newer definition of the suite (a process started before an
+    upgrade) does not drop the rows of runs it does not know. ``out``: the suite's output folder."""
+    kept, unnamed = {}, {}
+    for path in (suite_record(results_md, suite), Path(out) / "results.json"):
+        if path is not None:
+            k, u = _split_rows(_record_rows(path), specs)
+            kept.update(k)
+            unnamed.update(u)
+    return kept, unnamed
 
 
 def _with_defaults(recorded: dict[str, Any], cls: type) -> dict[str, Any]:
@@ -477,14 +502,12 @@ def run_suite(
         specs = [s for s in every if s.name in only]
     out = Path(out) / suite
     paper = load_paper_reference()
-    record = None if results_md is None else Path(results_md).parent / "results" / f"{suite}.json"
+    record = suite_record(results_md, suite)
     t0 = time.monotonic()
     fresh = {r["run"]: r for r in _run_cells(suite, specs, out, paper, engine, progress)}
     # Read after the runs, so parts run side by side keep each other's rows (the last to finish sees all).
-    recorded = {} if record is None else recorded_rows(record, every)
-    recorded.update(recorded_rows(out / "results.json", every))
+    recorded, unnamed = suite_recorded_rows(suite, out, results_md, every)
     rows = [fresh.get(s.name) or recorded[s.name] for s in every if s.name in fresh or s.name in recorded]
-    unnamed = {r.get("run"): r for p in (out / "results.json", record) if p for r in unnamed_rows(p, every)}
     others = {"other_rows": list(unnamed.values())} if unnamed else {}
     shown = compared_cells(rows)
     result = {

@@ -105,7 +105,7 @@ class ModelConfig:
     action_attends_trajectory: bool = True
     # Study, on by default: off, S and A never attend the prefix, in training and at sampling alike (a
     # traj_to_action_mask_prob near 1 is not this: that mask is training-only), so every scene fact reaches
-    # the actions through the trajectory expert and human data can help the robot only through the plan.
+    # the actions through the trajectory tokens: their plan, and their hidden states, which read the prefix.
     action_attends_prefix: bool = True
     # Loss. L = trajectory_loss_weight * L_traj + action_loss_weight * L_action (the public code's 32-dim
     # padded mean comes to about 3:7). Padded steps (a chunk past the episode end, holding still) are

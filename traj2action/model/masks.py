@@ -34,7 +34,7 @@ def block_table(
 ) -> Tensor:
     """(5, 5) bool. The first two options reproduce the public implementation, where S and A also see S';
     the third, off, is a control: S and A never see T, so the action expert is blind to the plan; the
-    fourth, off, a study: S and A never see P, so the scene reaches the actions only through the plan."""
+    fourth, off, a study: S and A never see P, so the scene reaches the actions only through T."""
     table = BLOCK_TABLE.clone()
     table[S, S_TRAJ] = robot_state_attends_trajectory_state
     table[A, S_TRAJ] = action_attends_trajectory_state
