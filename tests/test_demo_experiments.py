@@ -225,6 +225,63 @@ def test_a_suite_run_in_parts_keeps_every_recorded_row_and_retires_stale_ones(tm
         run_suite("zero-shot", tmp_path / "b", "tiny", only=["zs_baseline"], results_md=md, progress=False)
 
 
+def test_two_parts_finishing_at_once_both_stay_in_the_record(tmp_path, monkeypatch):
+    """Parts run side by side merge their rows one after the other, never over each other's read."""
+    import threading
+    import time
+
+    from traj2action.experiments import runner
+
+    md, out = tmp_path / "docs" / "results.md", tmp_path / "out"
+    parts = [["zs_baseline"], ["zs_traj_human"]]
+    for only in parts:  # trained and evaluated once, so the parts below only merge
+        run_suite("zero-shot", out, "tiny", only=only, progress=False)
+    (out / "zero-shot" / "results.json").unlink()
+    read = runner.suite_recorded_rows
+
+    def slow_read(*args):  # both parts would read an empty record before either writes
+        rows = read(*args)
+        time.sleep(0.5)
+        return rows
+
+    monkeypatch.setattr(runner, "suite_recorded_rows", slow_read)
+    threads = [
+        threading.Thread(
+            target=run_suite, args=("zero-shot", out, "tiny"), kwargs=dict(only=o, results_md=md)
+        )
+        for o in parts
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    record = json.loads((tmp_path / "docs" / "results" / "zero-shot.json").read_text())
+    assert [r["run"] for r in record["rows"]] == ["zs_baseline", "zs_traj_human"]
+    assert "2 of the suite's 4 runs are recorded" in md.read_text()
+
+
+def test_locked_holds_out_a_second_holder_until_the_first_leaves(tmp_path):
+    import threading
+
+    from traj2action.files import locked
+
+    order, entered = [], threading.Event()
+
+    def second():
+        with locked(tmp_path / "record"):
+            order.append("second")
+
+    with locked(tmp_path / "record", tmp_path / "docs"):
+        t = threading.Thread(target=lambda: (entered.set(), second()))
+        t.start()
+        entered.wait()
+        t.join(timeout=0.3)
+        assert t.is_alive()  # still waiting for the lock
+        order.append("first")
+    t.join()
+    assert order == ["first", "second"]
+
+
 def test_a_suite_run_in_parts_without_docs_keeps_every_part_in_its_results_json(tmp_path):
     """Rows of a run this definition of the suite does not name (written by a newer one, e.g. a part started
     after an upgrade) are kept as they are, and not shown."""

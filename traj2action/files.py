@@ -8,6 +8,7 @@ left shared datasets and checkpoints unreadable to the rest of a group).
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import secrets
@@ -67,6 +68,24 @@ def atomic_write(path: Path, suffix: str = ".tmp") -> Iterator[Path]:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+@contextmanager
+def locked(*folders: Path) -> Iterator[None]:
+    """Hold an exclusive advisory lock on each folder (created if missing), in a fixed order, until the
+    block ends: for read-merge-write of files that processes side by side update (a suite's record). The
+    lock is the kernel's (``flock`` on the folder), so a killed holder leaves nothing stale behind."""
+    held = []
+    try:
+        for folder in sorted({Path(f).resolve() for f in folders}):
+            folder.mkdir(parents=True, exist_ok=True)
+            fd = os.open(folder, os.O_RDONLY)
+            held.append(fd)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        for fd in reversed(held):
+            os.close(fd)  # closing the descriptor releases its lock
 
 
 def write_json_atomic(path: Path, data: Any, indent: int = 2) -> None:

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from traj2action.errors import RunError
-from traj2action.files import read_json_object, write_json_atomic
+from traj2action.files import locked, read_json_object, write_json_atomic
 from traj2action.parallel import EngineConfig, run_jobs
 
 from .pipeline import (
@@ -505,50 +505,54 @@ def run_suite(
     record = suite_record(results_md, suite)
     t0 = time.monotonic()
     fresh = {r["run"]: r for r in _run_cells(suite, specs, out, paper, engine, progress)}
-    # Read after the runs, so parts run side by side keep each other's rows (the last to finish sees all).
-    recorded, unnamed = suite_recorded_rows(suite, out, results_md, every)
-    rows = [fresh.get(s.name) or recorded[s.name] for s in every if s.name in fresh or s.name in recorded]
-    others = {"other_rows": list(unnamed.values())} if unnamed else {}
-    shown = compared_cells(rows)
-    result = {
-        "suite": suite,
-        "scale": scale,
-        "scale_settings": SCALES[scale].__dict__,
-        "rows": rows,
-        **others,
-    }
-    result.update(cells=shown, wall_s=time.monotonic() - t0)
-    out.mkdir(parents=True, exist_ok=True)  # a suite whose runs are all shared has no folder of its own yet
-    write_json_atomic(out / "results.json", json.loads(json.dumps(result, default=str)))
-    table = markdown_table(suite, rows)
-    if shown:
-        table += (
-            "\n\nCells: one run but for its training seed, its seeds pooled over their trials (same data, one "
-            "training seed each). `vs baseline`: the score minus that of the baseline on the same robot data, "
-            "paired by seed and evaluation configuration, with a Student-t interval over the configurations "
-            "(for a one-seed cell, that seed's configurations); `vs naive co-training` likewise, for a "
-            "trajectory expert with human data against naive co-training on the same robot and human "
-            "data:\n\n" + cell_table(shown)
-        )
-    (out / "table.md").write_text(table + "\n")
-    plot_suite(out / "plot.png", suite, rows)
-    if results_md is not None:
-        import shutil
+    # Read after the runs and under the lock, so parts run side by side keep each other's rows: the last to
+    # finish sees all, and two that finish at once merge one after the other.
+    with locked(out.parent, *([] if results_md is None else [Path(results_md).parent])):
+        recorded, unnamed = suite_recorded_rows(suite, out, results_md, every)
+        rows = [fresh.get(s.name) or recorded[s.name] for s in every if s.name in fresh or s.name in recorded]
+        others = {"other_rows": list(unnamed.values())} if unnamed else {}
+        shown = compared_cells(rows)
+        result = {
+            "suite": suite,
+            "scale": scale,
+            "scale_settings": SCALES[scale].__dict__,
+            "rows": rows,
+            **others,
+        }
+        result.update(cells=shown, wall_s=time.monotonic() - t0)
+        out.mkdir(
+            parents=True, exist_ok=True
+        )  # a suite whose runs are all shared has no folder of its own yet
+        write_json_atomic(out / "results.json", json.loads(json.dumps(result, default=str)))
+        table = markdown_table(suite, rows)
+        if shown:
+            table += (
+                "\n\nCells: one run but for its training seed, its seeds pooled over their trials (same data, one "
+                "training seed each). `vs baseline`: the score minus that of the baseline on the same robot data, "
+                "paired by seed and evaluation configuration, with a Student-t interval over the configurations "
+                "(for a one-seed cell, that seed's configurations); `vs naive co-training` likewise, for a "
+                "trajectory expert with human data against naive co-training on the same robot and human "
+                "data:\n\n" + cell_table(shown)
+            )
+        (out / "table.md").write_text(table + "\n")
+        plot_suite(out / "plot.png", suite, rows)
+        if results_md is not None:
+            import shutil
 
-        figure = record.with_suffix(".png")
-        figure.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(out / "plot.png", figure)
-        write_json_atomic(
-            record,
-            json.loads(json.dumps({"suite": suite, "scale": scale, "rows": rows, **others}, default=str)),
-        )
-        body = (
-            f"## {suite}\n\nScale `{scale}`: {scale_summary(every)}. Scores in percent with 95% intervals (Wilson for "
-            f"success rates, Student-t for task progress); `paper` is the real-robot figure of the paper.\n"
-            f"Reproduce: `traj2action experiment {suite} --scale {scale}`.\n\n{table}\n\n"
-            f"![{suite}](results/{suite}.png)\n\n"
-            f"Every row with its command, spec and per-trial outcomes: `{record.name}` beside the plot "
-            f"(`docs/results/`); {len(rows)} of the suite's {len(every)} runs are recorded.\n"
-        )
-        update_results_md(results_md, suite, body)
+            figure = record.with_suffix(".png")
+            figure.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(out / "plot.png", figure)
+            write_json_atomic(
+                record,
+                json.loads(json.dumps({"suite": suite, "scale": scale, "rows": rows, **others}, default=str)),
+            )
+            body = (
+                f"## {suite}\n\nScale `{scale}`: {scale_summary(every)}. Scores in percent with 95% intervals (Wilson for "
+                f"success rates, Student-t for task progress); `paper` is the real-robot figure of the paper.\n"
+                f"Reproduce: `traj2action experiment {suite} --scale {scale}`.\n\n{table}\n\n"
+                f"![{suite}](results/{suite}.png)\n\n"
+                f"Every row with its command, spec and per-trial outcomes: `{record.name}` beside the plot "
+                f"(`docs/results/`); {len(rows)} of the suite's {len(every)} runs are recorded.\n"
+            )
+            update_results_md(results_md, suite, body)
     return result
