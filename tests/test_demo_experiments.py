@@ -76,6 +76,44 @@ def test_suite_definitions():
         suite_runs("ablation", "cpu")
 
 
+def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks():
+    from traj2action.experiments.suites import NO_PREFIX_DROP_OVERRIDES, PREFIX_BLIND_OVERRIDES
+
+    plan = {s.name: s for s in suite_runs("plan", "cpu") if s.seed == 0}
+    paper = next(s for s in suite_runs("main", "cpu") if s.name == "pwb_img_traj_human")
+    assert {n for n, s in plan.items() if s.shared_with == "main"} == {
+        "pwb_img_baseline",
+        "pwb_img_naive",
+        "pwb_img_traj_human",
+        "pwb_img_traj_blind",
+    }
+    studies = {
+        "pwb_img_traj_prefix_blind": (paper.human, PREFIX_BLIND_OVERRIDES),
+        "pwb_img_traj_robot_prefix_blind": ((), PREFIX_BLIND_OVERRIDES),
+        "pwb_img_traj_human_nodrop": (paper.human, NO_PREFIX_DROP_OVERRIDES),
+        "pwb_img_traj_blind_nodrop": (paper.human, (*PLAN_BLIND_OVERRIDES, *NO_PREFIX_DROP_OVERRIDES)),
+    }
+    for name, (human, overrides) in studies.items():
+        study = plan[name]
+        assert study.human == human and study.overrides == (*paper.overrides, *overrides)
+        assert (
+            dataclasses.replace(
+                study, name=paper.name, label=paper.label, human=paper.human, overrides=paper.overrides
+            )
+            == paper
+        )
+    assert len(plan) == 8 and len(suite_runs("plan", "cpu")) == 8 * len(SCALES["cpu"].seeds)
+
+
+def test_tiny_plan_suite_trains_the_prefix_blind_pair_and_shares_mains_image_rows(tmp_path):
+    only = ["pwb_img_baseline", "pwb_img_traj_prefix_blind", "pwb_img_traj_robot_prefix_blind"]
+    result = run_suite("plan", tmp_path, "tiny", only=only, progress=False)
+    assert [r["run"] for r in result["rows"]] == only and all(r["trials"] == 2 for r in result["rows"])
+    assert (tmp_path / "main" / "runs" / "pwb_img_baseline" / "run.json").is_file()  # trained once, in main's
+    blind = json.loads((tmp_path / "plan" / "runs" / "pwb_img_traj_prefix_blind" / "run.json").read_text())
+    assert "model.action_attends_prefix=false" in blind["command"]
+
+
 def test_a_scales_human_reach_reaches_its_human_data_only():
     from traj2action.experiments import suites
 
@@ -136,7 +174,8 @@ def test_shared_runs_are_mains_runs_with_the_same_command(tmp_path):
     selected = {f"{t}_baseline" for t in ("pwb", "ptt", "srp", "spc", "pwb_img")}  # select's, at main's scale
     seeded = ("", "_s1", "_s2")  # the curves' ends are main's runs, seed by seed
     curves = {f"{task}_{run}{k}" for run in ("baseline", "traj_robot", "traj_human") for k in seeded}
-    assert {s.name for s in shared} == curves | selected
+    plan = {f"pwb_img_{run}{k}" for run in ("baseline", "naive", "traj_human", "traj_blind") for k in seeded}
+    assert {s.name for s in shared} == curves | selected | plan
     for s in shared:
         assert s.shared_with == "main"
         assert train_command(s, [], [], tmp_path) == train_command(main[s.name], [], [], tmp_path)

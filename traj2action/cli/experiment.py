@@ -55,6 +55,7 @@ def _run(args: argparse.Namespace) -> int:
         specs = suite_runs(args.name, args.scale)
         docs = None if args.no_docs else args.results_md
         recorded = suite_recorded_rows(args.name, args.out / args.name, docs, specs)[0]
+        width = max(len(spec.name) for spec in specs)
         for spec in specs:
             if args.missing:
                 if spec.name not in recorded:
@@ -66,7 +67,7 @@ def _run(args: argparse.Namespace) -> int:
             row = recorded.get(spec.name)
             status = f"{100 * row['score']:5.1f}" if row else "    -"
             print(
-                f"{spec.name:<24} {status} {spec.variant:<14} {spec.eval_task} robot={robot} human={human} "
+                f"{spec.name:<{width}} {status} {spec.variant:<14} {spec.eval_task} robot={robot} human={human} "
                 f"{spec.overrides}{shared}"
             )
         if args.list:

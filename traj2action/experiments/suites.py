@@ -86,6 +86,8 @@ SCALES = {
         trials=2,
         image_size=32,
         overrides=("save_every=2",),
+        image_preset="tiny",  # the image rows too (the defaults train the full image preset 1,500 steps)
+        image_steps=2,
     ),
 }
 
@@ -414,6 +416,52 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
     return runs
 
 
+# The plan's studies beside main's image rows: the action side blind to the prefix (every scene fact reaches
+# the actions through the trajectory tokens, ModelConfig.action_attends_prefix), with and without human data,
+# and the plan-blind control's pair without the training-time prefix drop (whose rows in the control see
+# neither the prefix nor the plan).
+PREFIX_BLIND_OVERRIDES = ("model.action_attends_prefix=false",)
+NO_PREFIX_DROP_OVERRIDES = ("model.traj_to_action_mask_prob=0",)
+
+
+def suite_plan(scale: SuiteScale) -> list[RunSpec]:
+    """Which route of the trajectory expert reaches the actions (PWB from images, where a plan could carry
+    what the observation lacks): main's image baseline, naive co-training, the paper's setting and its
+    plan-blind control (shared, trained once), then the studies above. Read the paper's setting against
+    the control (what the plan adds), and each prefix-blind run against the other (what human data add
+    when the scene reaches the actions only through the trajectory expert)."""
+    main = [_from_main(scale, n) for n in ("pwb_img_baseline", "pwb_img_naive", "pwb_img_traj_human")]
+    main.append(_from_main(scale, "pwb_img_traj_blind"))
+    paper = next(s for s in _image_runs(scale) if s.name == "pwb_img_traj_human")
+    studies = [
+        ("pwb_img_traj_prefix_blind", "traj_expert_prefix_blind", paper.human, PREFIX_BLIND_OVERRIDES),
+        (
+            "pwb_img_traj_robot_prefix_blind",
+            "traj_expert_robot_only_prefix_blind",
+            (),
+            PREFIX_BLIND_OVERRIDES,
+        ),
+        (
+            "pwb_img_traj_human_nodrop",
+            "traj_expert_with_human_no_prefix_drop",
+            paper.human,
+            NO_PREFIX_DROP_OVERRIDES,
+        ),
+        (
+            "pwb_img_traj_blind_nodrop",
+            "traj_expert_plan_blind_no_prefix_drop",
+            paper.human,
+            (*PLAN_BLIND_OVERRIDES, *NO_PREFIX_DROP_OVERRIDES),
+        ),
+    ]
+    return main + [
+        dataclasses.replace(
+            paper, name=n, label=lab, human=tuple(h), overrides=(*paper.overrides, *o), tags=()
+        )
+        for n, lab, h, o in studies
+    ]
+
+
 # Robot demos per task whose robot-only baselines ``select`` compares (issue 15: each task's baseline must
 # land between about 15% and 70%, chosen on validation configurations before any other variant is trained;
 # 5 and 10 are the scarce end, the paper's regime of few robot demos beside many human ones).
@@ -468,12 +516,13 @@ SUITES: dict[str, Callable[[SuiteScale], list[RunSpec]]] = {
     "substitution": suite_substitution,
     "fps": suite_fps,
     "zero-shot": suite_zero_shot,
+    "plan": suite_plan,
 }
 
 
 # Suites trained once per ``SuiteScale.seeds``; ``select`` chooses the scale from one seed and ``fidelity``
 # names its own seeds.
-SEEDED_SUITES = ("main", "scaling", "substitution", "zero-shot")
+SEEDED_SUITES = ("main", "scaling", "substitution", "zero-shot", "plan")
 
 
 def over_seeds(runs: list[RunSpec], seeds: tuple[int, ...]) -> list[RunSpec]:
