@@ -105,13 +105,41 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks():
     assert len(plan) == 8 and len(suite_runs("plan", "cpu")) == 8 * len(SCALES["cpu"].seeds)
 
 
-def test_tiny_plan_suite_trains_the_prefix_blind_pair_and_shares_mains_image_rows(tmp_path):
-    only = ["pwb_img_baseline", "pwb_img_traj_prefix_blind", "pwb_img_traj_robot_prefix_blind"]
-    result = run_suite("plan", tmp_path, "tiny", only=only, progress=False)
-    assert [r["run"] for r in result["rows"]] == only and all(r["trials"] == 2 for r in result["rows"])
-    assert (tmp_path / "main" / "runs" / "pwb_img_baseline" / "run.json").is_file()  # trained once, in main's
-    blind = json.loads((tmp_path / "plan" / "runs" / "pwb_img_traj_prefix_blind" / "run.json").read_text())
+def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoints(tmp_path):
+    """``plan`` beside ``main``'s recorded image baseline, on a machine without main's checkpoints; and
+    ``scaling``'s shared end under its own label and tags."""
+    from traj2action.experiments.runner import suite_recorded_rows
+
+    md = tmp_path / "docs" / "results.md"
+    run_suite("main", tmp_path / "a", "tiny", only=["pwb_img_baseline", "ptt_traj_robot"], results_md=md)
+    only = ["pwb_img_traj_prefix_blind", "pwb_img_traj_robot_prefix_blind"]
+    result = run_suite("plan", tmp_path / "b", "tiny", only=only, results_md=md, progress=False)
+    assert [r["run"] for r in result["rows"]] == ["pwb_img_baseline", *only]
+    assert not (tmp_path / "b" / "main").exists()  # read from main's record, not trained again
+    main_rows = {
+        r["run"]: r for r in json.loads((tmp_path / "docs" / "results" / "main.json").read_text())["rows"]
+    }
+    base = result["rows"][0]
+    assert (
+        base["per_trial"] == main_rows["pwb_img_baseline"]["per_trial"]
+        and base["spec"]["shared_with"] == "main"
+    )
+    cells = {c["runs"][0]: c for c in result["cells"]}
+    assert cells["pwb_img_traj_robot_prefix_blind"]["vs_baseline"] is not None  # paired with main's baseline
+    blind = json.loads(
+        (tmp_path / "b" / "plan" / "runs" / "pwb_img_traj_prefix_blind" / "run.json").read_text()
+    )
     assert "model.action_attends_prefix=false" in blind["command"]
+    specs = suite_runs("scaling", "tiny")
+    (end,) = suite_recorded_rows("scaling", tmp_path / "b" / "scaling", md, specs)[0].values()
+    assert (end["run"], end["label"], end["human_demos"]) == ("ptt_traj_robot", "human_0", 0)
+    # A recorded row whose run the owner has since changed is not shown.
+    record = tmp_path / "docs" / "results" / "main.json"
+    saved = json.loads(record.read_text())
+    for r in saved["rows"]:
+        r["spec"]["steps"] = 999
+    record.write_text(json.dumps(saved))
+    assert suite_recorded_rows("scaling", tmp_path / "b" / "scaling", md, specs)[0] == {}
 
 
 def test_a_scales_human_reach_reaches_its_human_data_only():

@@ -418,13 +418,50 @@ def suite_recorded_rows(
     ``results.json`` (the latter's win), and those of runs the suite does not name: kept as they are,
     unshown, so that a part run by an older or newer definition of the suite (a process started before an
     upgrade) does not drop the rows of runs it does not know. ``out``: the suite's output folder."""
-    kept, unnamed = {}, {}
+    kept, unnamed = _shared_rows(suite, out, results_md, specs), {}
     for path in (suite_record(results_md, suite), Path(out) / "results.json"):
         if path is not None:
             k, u = _split_rows(_record_rows(path), specs)
             kept.update(k)
             unnamed.update(u)
     return kept, unnamed
+
+
+# What names a run in a suite but not what it trains or how it is scored: a run shared with another suite
+# (``RunSpec.shared_with``) carries that suite's own label and tags there.
+_NAMING_FIELDS = ("label", "tags", "shared_with")
+
+
+def _shared_rows(
+    suite: str, out: Path, results_md: Path | None, specs: list[RunSpec]
+) -> dict[str, dict[str, Any]]:
+    """The rows of ``specs`` shared with another suite as that suite recorded them (the same run, trained
+    and evaluated once), named as this suite names them: so a suite whose shared runs its owner has
+    recorded shows them without a checkpoint on this machine."""
+    rows = {}
+    for owner in sorted({s.shared_with for s in specs if s.shared_with}):
+        mine = {s.name: s for s in specs if s.shared_with == owner}
+        recorded = []
+        for path in (suite_record(results_md, owner), Path(out).parent / owner / "results.json"):
+            if path is not None:
+                recorded += _record_rows(path)
+        originals = {
+            r["run"]: r for r in recorded if r.get("run") in mine and isinstance(r.get("spec"), dict)
+        }
+        renamed = [{**r, "spec": {**r["spec"], **_naming(mine[n])}} for n, r in originals.items()]
+        paper = load_paper_reference()
+        for name, r in _split_rows(renamed, list(mine.values()))[0].items():
+            s = mine[name]
+            owner_tags = {t[0] for t in originals[name]["spec"].get("tags") or ()}
+            row = {k: v for k, v in r.items() if k not in owner_tags}
+            row.update(label=s.label, **dict(s.tags))
+            rows[name] = {**row, "paper": paper_figure(suite, row, paper)}
+    return rows
+
+
+def _naming(spec: RunSpec) -> dict[str, Any]:
+    """The fields of ``_NAMING_FIELDS`` as a recorded spec holds them (JSON)."""
+    return {k: json.loads(json.dumps(getattr(spec, k))) for k in _NAMING_FIELDS}
 
 
 def _with_defaults(recorded: dict[str, Any], cls: type) -> dict[str, Any]:
