@@ -557,9 +557,8 @@ def run_suite(
             **others,
         }
         result.update(cells=shown, wall_s=time.monotonic() - t0)
-        out.mkdir(
-            parents=True, exist_ok=True
-        )  # a suite whose runs are all shared has no folder of its own yet
+        # A suite whose runs are all shared has no folder of its own yet.
+        out.mkdir(parents=True, exist_ok=True)
         write_json_atomic(out / "results.json", json.loads(json.dumps(result, default=str)))
         table = markdown_table(suite, rows)
         if shown:
