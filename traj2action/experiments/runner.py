@@ -438,7 +438,7 @@ def _shared_rows(
     """The rows of ``specs`` shared with another suite as that suite recorded them (the same run, trained
     and evaluated once), named as this suite names them: so a suite whose shared runs its owner has
     recorded shows them without a checkpoint on this machine."""
-    rows = {}
+    rows, paper = {}, None
     for owner in sorted({s.shared_with for s in specs if s.shared_with}):
         mine = {s.name: s for s in specs if s.shared_with == owner}
         recorded = []
@@ -449,7 +449,7 @@ def _shared_rows(
             r["run"]: r for r in recorded if r.get("run") in mine and isinstance(r.get("spec"), dict)
         }
         renamed = [{**r, "spec": {**r["spec"], **_naming(mine[n])}} for n, r in originals.items()]
-        paper = load_paper_reference()
+        paper = paper or load_paper_reference()
         for name, r in _split_rows(renamed, list(mine.values()))[0].items():
             s = mine[name]
             owner_tags = {t[0] for t in originals[name]["spec"].get("tags") or ()}

@@ -430,9 +430,10 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
     plan-blind control (shared, trained once), then the studies above. Read the paper's setting against
     the control (what the plan adds), and each prefix-blind run against the other (what human data add
     when the scene reaches the actions only through the trajectory expert)."""
-    main = [_from_main(scale, n) for n in ("pwb_img_baseline", "pwb_img_naive", "pwb_img_traj_human")]
-    main.append(_from_main(scale, "pwb_img_traj_blind"))
-    paper = next(s for s in _image_runs(scale) if s.name == "pwb_img_traj_human")
+    image = {s.name: s for s in _image_runs(scale)}  # main's image rows, built once
+    shared = ("pwb_img_baseline", "pwb_img_naive", "pwb_img_traj_human", "pwb_img_traj_blind")
+    main = [dataclasses.replace(image[n], shared_with="main") for n in shared]
+    paper = image["pwb_img_traj_human"]
     studies = [
         ("pwb_img_traj_prefix_blind", "traj_expert_prefix_blind", paper.human, PREFIX_BLIND_OVERRIDES),
         (
