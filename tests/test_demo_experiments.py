@@ -76,7 +76,8 @@ def test_suite_definitions():
         suite_runs("ablation", "cpu")
 
 
-def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks():
+def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or_flow_time():
+    from traj2action.experiments.pipeline import PLAN_AHEAD_ENDPOINT
     from traj2action.experiments.suites import NO_PREFIX_DROP_OVERRIDES, PREFIX_BLIND_OVERRIDES
 
     plan = {s.name: s for s in suite_runs("plan", "cpu") if s.seed == 0}
@@ -92,6 +93,7 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks():
         "pwb_img_traj_robot_prefix_blind": ((), PREFIX_BLIND_OVERRIDES),
         "pwb_img_traj_human_nodrop": (paper.human, NO_PREFIX_DROP_OVERRIDES),
         "pwb_img_traj_blind_nodrop": (paper.human, (*PLAN_BLIND_OVERRIDES, *NO_PREFIX_DROP_OVERRIDES)),
+        "pwb_img_traj_ahead": (paper.human, PLAN_AHEAD_ENDPOINT),
     }
     for name, (human, overrides) in studies.items():
         study = plan[name]
@@ -102,7 +104,7 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks():
             )
             == paper
         )
-    assert len(plan) == 8 and len(suite_runs("plan", "cpu")) == 8 * len(SCALES["cpu"].seeds)
+    assert len(plan) == 9 and len(suite_runs("plan", "cpu")) == 9 * len(SCALES["cpu"].seeds)
 
 
 def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoints(tmp_path):
@@ -624,3 +626,36 @@ def test_a_suite_on_ray_equals_the_serial_run(tmp_path):
             for root in (tmp_path / "a", tmp_path / "b")
         )
         assert a and all(filecmp.cmp(x, y, shallow=False) for x, y in zip(a, b, strict=True))
+
+
+def test_parts_side_by_side_collect_a_shared_dataset_once(tmp_path, monkeypatch):
+    """Two parts of a suite need the same dataset at once: the first collects it, the second waits and
+    reuses it (without the lock it took the half-written copy for an interrupted one and deleted it)."""
+    import threading
+    import time
+
+    from traj2action.experiments.pipeline import DONE, DataSpec, ensure_dataset
+    from traj2action.sim import collection
+
+    calls = []
+
+    def slow_collect(task, embodiment, episodes, out, **kwargs):
+        calls.append(out)
+        out.mkdir(parents=True)
+        time.sleep(0.3)  # the second part asks while this one is still writing
+        (out / "episode_0.bin").write_text("data")
+
+    monkeypatch.setattr(collection, "collect", slow_collect)
+    spec = DataSpec(task="pwb", embodiment="robot", episodes=1)
+    got = []
+    threads = [
+        threading.Thread(target=lambda: got.append(ensure_dataset(tmp_path, spec, progress=False)))
+        for _ in range(2)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    out = tmp_path / spec.name
+    assert calls == [out] and got == [out, out]
+    assert (out / "episode_0.bin").read_text() == "data" and (out / DONE).is_file()

@@ -17,8 +17,10 @@ from typing import Any
 
 from traj2action.config import frozen, to_dict
 from traj2action.errors import RunError
+from traj2action.files import locked
 
 DONE = "collected.json"
+LOCKS = ".locks"  # under a data or runs root: one folder a dataset or run, locked while it is made
 
 
 @frozen
@@ -101,25 +103,29 @@ def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Pa
 
     out = Path(data_root) / spec.name
     done = out / DONE
-    if done.is_file() and json.loads(done.read_text()).get("sim_version") == sim_version([spec.embodiment]):
-        return out
-    if out.exists():  # an interrupted collection, or one by an older simulation: start it again
-        shutil.rmtree(out)
-    t0 = time.monotonic()
-    collect(
-        spec.task,
-        spec.embodiment,
-        spec.episodes,
-        out,
-        seed=spec.seed,
-        image_size=spec.image_size,
-        tray=spec.tray,
-        push=spec.push,
-        reach=spec.reach,
-        after_success=spec.after_success,
-        progress=progress,
-    )
-    mark_collected(out, spec, time.monotonic() - t0)
+    # Parts of a suite run side by side share datasets: one collects, the others wait and reuse it (unlocked,
+    # a second part would take the first's half-written copy for an interrupted one and delete it).
+    with locked(Path(data_root) / LOCKS / spec.name):
+        made = json.loads(done.read_text()).get("sim_version") if done.is_file() else None
+        if made == sim_version([spec.embodiment]):
+            return out
+        if out.exists():  # an interrupted collection, or one by an older simulation: start it again
+            shutil.rmtree(out)
+        t0 = time.monotonic()
+        collect(
+            spec.task,
+            spec.embodiment,
+            spec.episodes,
+            out,
+            seed=spec.seed,
+            image_size=spec.image_size,
+            tray=spec.tray,
+            push=spec.push,
+            reach=spec.reach,
+            after_success=spec.after_success,
+            progress=progress,
+        )
+        mark_collected(out, spec, time.monotonic() - t0)
     return out
 
 
@@ -147,14 +153,21 @@ def train_command(spec: RunSpec, robot: Sequence[Path], human: Sequence[Path], o
 
 def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bool = True) -> Path:
     """Train the run (or resume it, or skip it if finished); returns its run directory."""
+    robot = [ensure_dataset(data_root, d, progress) for d in spec.robot]
+    human = [ensure_dataset(data_root, d, progress) for d in spec.human]
+    out = Path(runs_root) / spec.name
+    with locked(Path(runs_root) / LOCKS / spec.name):  # a run two suites share trains once
+        return _train_unless_finished(spec, robot, human, out, progress)
+
+
+def _train_unless_finished(
+    spec: RunSpec, robot: list[Path], human: list[Path], out: Path, progress: bool
+) -> Path:
     import shlex
 
     from traj2action.train.data import build_training_data, training_config
     from traj2action.train.trainer import train
 
-    robot = [ensure_dataset(data_root, d, progress) for d in spec.robot]
-    human = [ensure_dataset(data_root, d, progress) for d in spec.human]
-    out = Path(runs_root) / spec.name
     info = out / "run.json"
     cmd = train_command(spec, robot, human, out)
     marker = out / "sim_version.json"  # the simulation that made the run's data (datasets are recollected

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from traj2action.config import frozen
 from traj2action.constants import TASKS
 
-from .pipeline import PLAN_EXECUTED_OVERRIDES, DataSpec, RunSpec, Scale
+from .pipeline import PLAN_AHEAD_ENDPOINT, PLAN_EXECUTED_OVERRIDES, DataSpec, RunSpec, Scale
 
 
 @frozen
@@ -419,7 +419,9 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
 # The plan's studies beside main's image rows: the action side blind to the prefix (every scene fact reaches
 # the actions through the trajectory tokens, ModelConfig.action_attends_prefix), with and without human data,
 # and the plan-blind control's pair without the training-time prefix drop (whose rows in the control see
-# neither the prefix nor the plan).
+# neither the prefix nor the plan); and the plan ahead in flow time (the demo's setting, PLAN_AHEAD_ENDPOINT),
+# under which the action expert reads a plan cleaner than its own noisy chunk where at the paper's shared
+# time the two are equally noisy, executed by the action expert rather than by plan_positions.
 PREFIX_BLIND_OVERRIDES = ("model.action_attends_prefix=false",)
 NO_PREFIX_DROP_OVERRIDES = ("model.traj_to_action_mask_prob=0",)
 
@@ -454,6 +456,7 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
             paper.human,
             (*PLAN_BLIND_OVERRIDES, *NO_PREFIX_DROP_OVERRIDES),
         ),
+        ("pwb_img_traj_ahead", "traj_expert_with_human_plan_ahead", paper.human, PLAN_AHEAD_ENDPOINT),
     ]
     return main + [
         dataclasses.replace(
