@@ -116,7 +116,7 @@ def _fit(args: argparse.Namespace) -> dict:
 def _sim(args: argparse.Namespace) -> dict:
     """Reconstruct simulated human episodes (the simulator's own hand, not MANO-shaped) against their truth."""
     from traj2action.data import Dataset
-    from traj2action.hand.reconstruct import ReconstructConfig, reconstruct_session
+    from traj2action.hand.reconstruct import ReconstructConfig, fit_session
     from traj2action.hand.session import load_session
     from traj2action.hand.sim_sessions import calibration_from_sim, sim_episode_to_session
 
@@ -131,7 +131,7 @@ def _sim(args: argparse.Namespace) -> dict:
                 args.sim_dataset, k, Path(tmp) / f"e{k}", args.sim_noise_px, args.missing, k
             )
             session = load_session(path)
-            fit = reconstruct_session(session, cams, layer, cfg)
+            fit = fit_session(session, cams, layer, cfg).fit
             truth = session.ground_truth()["endpoint"]
             errors.append(np.linalg.norm(fit.endpoint[fit.valid] - truth[fit.valid], axis=-1))
             fitted.append(fit.valid.mean())

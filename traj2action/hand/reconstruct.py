@@ -242,20 +242,6 @@ def session_keypoints(
     return synced_keypoints(session, per_camera)
 
 
-def reconstruct_session(
-    session: Session,
-    cameras: Mapping[str, Camera],
-    layer: ManoLayer,
-    config: ReconstructConfig,
-    detector_factory: Callable[[str], HandDetector] | None = None,
-    progress: bool = False,
-) -> FitResult:
-    """Detect (or read) 2D keypoints in every static view and fit MANO to all views, frame by frame."""
-    cams = check_calibration(session, cameras)
-    kp = session_keypoints(session, config, detector_factory, progress)
-    return MultiViewFitter(layer, cams, config.fit).fit(kp, progress=progress)
-
-
 def _write_report(path: Path, session: Session, cams: Sequence[Camera], fit: FitResult, arrays, kp) -> Path:
     """The check picture of one session: the left view at its median-error frame."""
     from .report import fit_report, report_frame
