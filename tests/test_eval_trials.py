@@ -219,4 +219,5 @@ def test_a_failed_trial_says_what_happened_to_the_object():
     failures = summary_of(rows, "success_rate")["failures"]
     assert list(failures) == list(FAILURE_KINDS) and sum(failures.values()) == 2
     assert failures["not_moved"] == 1
-    assert "failures" not in summary_of([{"success": False}], "success_rate")
+    assert "failures" not in summary_of([{"success": False}], "success_rate")  # a robot that cannot tell
+    assert summary_of([scripted], "success_rate")["failures"] == dict.fromkeys(FAILURE_KINDS, 0)

@@ -190,8 +190,10 @@ def summary_of(rows: Sequence[Mapping[str, Any]], metric: str) -> dict[str, Any]
     prompt's trials under ``by_prompt``, since the pooled number hides which target the policy learned."""
     waypoints = [r.get("waypoints") or 0 for r in rows] if metric == "task_progress" else None
     summary = summarise(metric, [bool(r["success"]) for r in rows], waypoints)
-    kinds = [r.get("failure") for r in rows if not r["success"]]
-    if any(kinds):  # a simulated robot says what happened to the object
+    # A simulated robot says what happened to the object (every row has "failure", None on success), so
+    # its summary always has the table, all zeros where every trial succeeded.
+    if any("failure" in r for r in rows):
+        kinds = [r["failure"] for r in rows if not r["success"]]
         summary["failures"] = {k: kinds.count(k) for k in FAILURE_KINDS}
     prompts = sorted({r["prompt"] for r in rows if r.get("prompt") is not None})
     if len(prompts) > 1:
