@@ -584,6 +584,23 @@ def test_a_trajectory_time_lead_lets_the_plan_run_ahead():
         _cfg("traj2action", "trajectory_time_lead=1").validate()
 
 
+def test_plan_rows_past_the_lead_draw_the_trajectory_time_itself():
+    """With plan_rows_past_lead a row without actions never gets a plan already clean: its trajectory
+    time is the drawn time; rows with actions keep theirs. It needs a lead."""
+    has_action = torch.tensor([True, False] * 64)
+    off, _ = _policy("traj2action", "trajectory_time_lead=0.5")
+    on, _ = _policy("traj2action", "trajectory_time_lead=0.5", "plan_rows_past_lead=true")
+    torch.manual_seed(0)
+    drawn = off.training_time(has_action)
+    torch.manual_seed(0)
+    moved = on.training_time(has_action)
+    assert torch.equal(moved[has_action], drawn[has_action])
+    assert (moved[~has_action] > 0.5).all() and (drawn[~has_action] <= 0.5).any()
+    torch.testing.assert_close(on.trajectory_time(moved)[~has_action], drawn[~has_action])
+    with pytest.raises(ConfigError, match="plan_rows_past_lead needs trajectory_time_lead"):
+        _cfg("traj2action", "plan_rows_past_lead=true").validate()
+
+
 @pytest.mark.parametrize(
     ("damage", "message"),
     [

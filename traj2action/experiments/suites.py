@@ -421,7 +421,8 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
 # and the plan-blind control's pair without the training-time prefix drop (whose rows in the control see
 # neither the prefix nor the plan); and the plan ahead in flow time (the demo's setting, PLAN_AHEAD_ENDPOINT),
 # under which the action expert reads a plan cleaner than its own noisy chunk where at the paper's shared
-# time the two are equally noisy, executed by the action expert rather than by plan_positions.
+# time the two are equally noisy, executed by the action expert rather than by plan_positions; and that
+# setting with its human rows drawn past the lead, so none of them has a clean plan and trains nothing.
 PREFIX_BLIND_OVERRIDES = ("model.action_attends_prefix=false",)
 NO_PREFIX_DROP_OVERRIDES = ("model.traj_to_action_mask_prob=0",)
 
@@ -457,6 +458,12 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
             (*PLAN_BLIND_OVERRIDES, *NO_PREFIX_DROP_OVERRIDES),
         ),
         ("pwb_img_traj_ahead", "traj_expert_with_human_plan_ahead", paper.human, PLAN_AHEAD_ENDPOINT),
+        (
+            "pwb_img_traj_ahead_past_lead",
+            "traj_expert_with_human_plan_ahead_plan_rows_past_lead",
+            paper.human,
+            (*PLAN_AHEAD_ENDPOINT, "model.plan_rows_past_lead=true"),
+        ),
     ]
     return main + [
         dataclasses.replace(

@@ -115,6 +115,11 @@ class ModelConfig:
     # the plan runs ahead: at action time t it is at max((t - l) / (1 - l), time_offset), clean once the
     # actions reach t = l (a departure from the paper, for studying whether the actions follow the plan).
     trajectory_time_lead: float = 0.0
+    # With a lead, rows without actions (human rows) would lose a third of their draws: at t <= lead their
+    # plan is clean and trains nothing (P(t <= 0.5) = 0.35 under Beta(1.5, 1)). On, those rows draw their
+    # action time past the lead, so their trajectory time follows the time distribution itself; action
+    # rows keep the joint times sampling visits. Off by default, so recorded lead runs reproduce.
+    plan_rows_past_lead: bool = False
     # The frame of the trajectory tokens: "world" (the paper: absolute points, mean-std normalised) or, a
     # study, "endpoint" (the points less the current endpoint, over the trajectory std): the frame the state
     # presets' environment state is in, so a plan need not add the absolute position to reach a target.
@@ -223,6 +228,10 @@ class ModelConfig:
             )
         if not 0.0 <= self.trajectory_time_lead < 1.0:
             raise ConfigError(f"trajectory_time_lead must be in [0, 1), got {self.trajectory_time_lead}")
+        if self.plan_rows_past_lead and self.trajectory_time_lead == 0:
+            raise ConfigError(
+                "plan_rows_past_lead needs trajectory_time_lead > 0 (without a lead it changes nothing)"
+            )
         for name in ("trajectory_loss_weight", "action_loss_weight"):
             w = getattr(self, name)
             if not 0.0 <= w < float("inf"):

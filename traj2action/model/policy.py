@@ -268,6 +268,16 @@ class Traj2ActionPolicy(nn.Module):
             return t
         return ((t - lead) / (1 - lead)).clamp(min=self.cfg.time_offset)
 
+    def training_time(self, has_action: Tensor) -> Tensor:
+        """(B,) action flow times for a training batch whose rows with actions are ``has_action`` (B,)
+        bool; with ``plan_rows_past_lead`` the other rows are moved past the lead (see ModelConfig)."""
+        cfg = self.cfg
+        t = _sample_time(cfg, has_action.shape[0], has_action.device)
+        if not cfg.plan_rows_past_lead:
+            return t
+        lead = cfg.trajectory_time_lead
+        return torch.where(has_action, t, lead + (1 - lead) * t)
+
     def _trajectory_step(self, t: Tensor, dt: float) -> Tensor | float:
         """The trajectory's Euler step when the actions step by ``dt`` from ``t``: ``dt`` itself, or
         (B, 1, 1) with a lead."""
@@ -341,7 +351,7 @@ class Traj2ActionPolicy(nn.Module):
         has_action = _get(batch, C.HAS_ACTION, dev).bool().reshape(b)
         act, act_valid = self._action_target(batch, has_action, b, dev)  # (B, H, Da), (B, H, Da)
 
-        t = _sample_time(cfg, b, dev)
+        t = self.training_time(has_action)
         noise_act = torch.randn_like(act)
         x_act = t[:, None, None] * noise_act + (1 - t[:, None, None]) * act
         x_traj = traj = traj_valid = noise_traj = None
