@@ -94,6 +94,10 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
         "pwb_img_traj_human_nodrop": (paper.human, NO_PREFIX_DROP_OVERRIDES),
         "pwb_img_traj_blind_nodrop": (paper.human, (*PLAN_BLIND_OVERRIDES, *NO_PREFIX_DROP_OVERRIDES)),
         "pwb_img_traj_ahead": (paper.human, PLAN_AHEAD_ENDPOINT),
+        "pwb_img_traj_ahead_past_lead": (
+            paper.human,
+            (*PLAN_AHEAD_ENDPOINT, "model.plan_rows_past_lead=true"),
+        ),
     }
     for name, (human, overrides) in studies.items():
         study = plan[name]
@@ -104,7 +108,7 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
             )
             == paper
         )
-    assert len(plan) == 9 and len(suite_runs("plan", "cpu")) == 9 * len(SCALES["cpu"].seeds)
+    assert len(plan) == 10 and len(suite_runs("plan", "cpu")) == 10 * len(SCALES["cpu"].seeds)
 
 
 def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoints(tmp_path):
