@@ -422,7 +422,8 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
 # neither the prefix nor the plan); and the plan ahead in flow time (the demo's setting, PLAN_AHEAD_ENDPOINT),
 # under which the action expert reads a plan cleaner than its own noisy chunk where at the paper's shared
 # time the two are equally noisy, executed by the action expert rather than by plan_positions; and that
-# setting with its human rows drawn past the lead, so none of them has a clean plan and trains nothing.
+# setting with its human rows drawn past the lead, so none of them has a clean plan and trains nothing; and
+# the plan ahead trained twice as long, since its plan is 2-3 cm off where the image model under-fits.
 PREFIX_BLIND_OVERRIDES = ("model.action_attends_prefix=false",)
 NO_PREFIX_DROP_OVERRIDES = ("model.traj_to_action_mask_prob=0",)
 
@@ -465,12 +466,27 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
             (*PLAN_AHEAD_ENDPOINT, "model.plan_rows_past_lead=true"),
         ),
     ]
-    return main + [
+    rows = main + [
         dataclasses.replace(
             paper, name=n, label=lab, human=tuple(h), overrides=(*paper.overrides, *o), tags=()
         )
         for n, lab, h, o in studies
     ]
+    ahead = next(r for r in rows if r.name == "pwb_img_traj_ahead")
+    return [*rows, _longer(ahead, "pwb_img_traj_ahead_3k", f"{ahead.label}_3000_steps", factor=2)]
+
+
+def _longer(spec: RunSpec, name: str, label: str, factor: int) -> RunSpec:
+    """``spec`` trained ``factor`` times as many steps, its learning-rate decay stretched to match: whether
+    the image model's under-fit, not the method, bounds its plan. One such run takes a whole CPU, so it
+    trains on two threads (the row's own setting: a two-thread run is not the one-thread run resumed)."""
+    steps = spec.steps * factor
+    swap = {"schedule.decay_steps": str(steps), "torch_threads": "2"}
+    overrides = tuple(
+        f"{o.split('=', 1)[0]}={swap[o.split('=', 1)[0]]}" if o.split("=", 1)[0] in swap else o
+        for o in spec.overrides
+    )
+    return dataclasses.replace(spec, name=name, label=label, steps=steps, overrides=overrides)
 
 
 # Robot demos per task whose robot-only baselines ``select`` compares (issue 15: each task's baseline must
