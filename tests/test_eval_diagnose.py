@@ -244,10 +244,18 @@ def test_plan_errors_by_hand():
     e = dg.plan_errors(plan, true, pad)
     assert e["ade_cm"].item() == pytest.approx(1.0, abs=1e-4)  # (0 + 3 + 0) / 3 real steps
     assert e["fde_cm"].item() == pytest.approx(0.0, abs=1e-5)
+    assert e["start_cm"].item() == pytest.approx(0.0, abs=1e-5)
+    assert e["offset_cm"].item() == pytest.approx(1.0, abs=1e-4)  # the kink's 3 cm over 3 real steps
+    # once that 1 cm offset is removed: |(0, -1)|, |(0, 2)|, |(0, -1)| cm -> 4 / 3
+    assert e["shape_cm"].item() == pytest.approx(4 / 3, abs=1e-4)
+    shifted = dg.plan_errors(true + torch.tensor([0.0, 0.0, 0.02]), true, pad)  # right shape, 2 cm too high
+    assert shifted["start_cm"].item() == pytest.approx(2.0, abs=1e-4)
+    assert shifted["offset_cm"].item() == pytest.approx(2.0, abs=1e-4)
+    assert shifted["shape_cm"].item() == pytest.approx(0.0, abs=1e-4)
     assert e["plan_jitter_cm"].item() == pytest.approx(6.0, abs=1e-4)  # |0 - 2*3 + 0| over one real d2
     assert e["ground_truth_jitter_cm"].item() == pytest.approx(0.0, abs=1e-4)
     all_pad = dg.plan_errors(plan, true, torch.ones(1, 4, dtype=torch.bool))
-    assert torch.isnan(all_pad["ade_cm"]).all() and torch.isnan(all_pad["fde_cm"]).all()
+    assert all(torch.isnan(v).all() for v in all_pad.values())
 
 
 def test_a_chunk_phase_is_read_from_its_gripper_commands():

@@ -20,7 +20,9 @@ the checkpoint was **not** trained on: on training episodes every figure looks b
     (every other frame). A chunk (50 steps at 10 Hz) outlasts a PWB approach, so the window is shorter.
 ``plan_quality`` (robot and human frames, separately)
     The sampled plan against the ground-truth trajectory over its non-padded steps: ``ade_cm`` (mean
-    distance), ``fde_cm`` (at the last non-padded step), and ``plan_jitter_cm`` vs
+    distance), ``fde_cm`` (at the last non-padded step), ``start_cm`` (the first point against where the
+    robot is), ``offset_cm`` and ``shape_cm`` (the plan's mean offset from the truth, and the distance left
+    once it is removed: a plan of the right shape in the wrong place, or the reverse), and ``plan_jitter_cm`` vs
     ``ground_truth_jitter_cm`` (mean norm of the second difference of the points: a jagged random walk
     shows as a jitter far above the ground truth's). ``plan_action_agreement`` compares, on robot frames,
     the end-effector path the sampled actions imply (trajectory state + summed position deltas; action k
@@ -94,6 +96,9 @@ UNITS = {
     "ee_final_error_cm": "cm, the same at the last step of the chunk",
     "ade_cm": "cm, mean distance of plan and ground-truth points over non-padded steps",
     "fde_cm": "cm, distance at the last non-padded step",
+    "start_cm": "cm, distance of the plan's first point and the ground truth's (where the robot is)",
+    "offset_cm": "cm, norm of the plan's mean offset from the ground truth over non-padded steps",
+    "shape_cm": "cm, ade_cm once that mean offset is taken off the plan",
     "jitter_cm": "cm, mean norm of the second difference of consecutive points (non-padded)",
     "agreement_cm": "cm, distance of start + summed action position deltas and the trajectory, per point",
     "velocity_rms": "normalised units per unit flow time, rms over samples, the 7 action dims, H steps",
@@ -282,9 +287,18 @@ def plan_errors(plan: Tensor, true: Tensor, is_pad: Tensor) -> dict[str, Tensor]
         d2 = (x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]).norm(dim=-1) * 100
         return torch.where(m > 0, (d2 * v2).sum(1) / m.clamp(min=1), nan)
 
+    # The error split into where the plan goes and how it gets there: its mean offset from the truth over
+    # the real steps (a plan that reaches the right shape at the wrong place) and the distance left once
+    # that offset is removed; and where it starts against where the robot is (the truth's first point).
+    err = (plan.float() - true) * valid[..., None]  # (B, L, 3)
+    offset = err.sum(1) / n.clamp(min=1)[:, None]  # (B, 3)
+    shape = ((plan.float() - offset[:, None] - true).norm(dim=-1) * 100 * valid).sum(1) / n.clamp(min=1)
     return {
         "ade_cm": ade,
         "fde_cm": fde,
+        "start_cm": torch.where(n > 0, dist[:, 0], nan),
+        "offset_cm": torch.where(n > 0, offset.norm(dim=-1) * 100, nan),
+        "shape_cm": torch.where(n > 0, shape, nan),
         "plan_jitter_cm": jitter(plan.float()),
         "ground_truth_jitter_cm": jitter(true),
     }
@@ -700,12 +714,23 @@ def _report(
             "units": {
                 "ade_cm": UNITS["ade_cm"],
                 "fde_cm": UNITS["fde_cm"],
+                "start_cm": UNITS["start_cm"],
+                "offset_cm": UNITS["offset_cm"],
+                "shape_cm": UNITS["shape_cm"],
                 "plan_jitter_cm": UNITS["jitter_cm"],
                 "ground_truth_jitter_cm": UNITS["jitter_cm"],
                 "plan_action_agreement": UNITS["agreement_cm"],
             }
         }
-        names = ("ade_cm", "fde_cm", "plan_jitter_cm", "ground_truth_jitter_cm")
+        names = (
+            "ade_cm",
+            "fde_cm",
+            "start_cm",
+            "offset_cm",
+            "shape_cm",
+            "plan_jitter_cm",
+            "ground_truth_jitter_cm",
+        )
         for kind, n in (("robot", n_robot), ("human", n_human)):
             pq[kind] = _group(acc, f"plan_quality.{kind}", names) if n else None
             if not n:
