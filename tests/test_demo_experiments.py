@@ -113,7 +113,11 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
     assert longer.steps == 2 * ahead.steps and longer.label == f"{ahead.label}_3000_steps"
     swapped = {"schedule.decay_steps=1500": "schedule.decay_steps=3000", "torch_threads=1": "torch_threads=2"}
     assert longer.overrides == tuple(swapped.get(o, o) for o in ahead.overrides) != ahead.overrides
-    assert len(plan) == 11 and len(suite_runs("plan", "cpu")) == 11 * len(SCALES["cpu"].seeds)
+    augmented = plan["pwb_img_traj_ahead_aug"]  # the plan ahead with pi0's augmentation, on two threads
+    assert augmented.steps == ahead.steps and augmented.label == f"{ahead.label}_augmented"
+    threads = {"torch_threads=1": "torch_threads=2"}
+    assert augmented.overrides == (*(threads.get(o, o) for o in ahead.overrides), "augment.enabled=true")
+    assert len(plan) == 12 and len(suite_runs("plan", "cpu")) == 12 * len(SCALES["cpu"].seeds)
 
 
 def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoints(tmp_path):

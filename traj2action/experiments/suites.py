@@ -423,7 +423,8 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
 # under which the action expert reads a plan cleaner than its own noisy chunk where at the paper's shared
 # time the two are equally noisy, executed by the action expert rather than by plan_positions; and that
 # setting with its human rows drawn past the lead, so none of them has a clean plan and trains nothing; and
-# the plan ahead trained twice as long, since its plan is 2-3 cm off where the image model under-fits.
+# the plan ahead trained twice as long, or with pi0's image augmentation, since its plan is 2-3 cm off and
+# mostly by a rigid offset (where it goes), 1.5 cm on its training frames and 2.4 on held-out ones.
 PREFIX_BLIND_OVERRIDES = ("model.action_attends_prefix=false",)
 NO_PREFIX_DROP_OVERRIDES = ("model.traj_to_action_mask_prob=0",)
 
@@ -473,20 +474,32 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
         for n, lab, h, o in studies
     ]
     ahead = next(r for r in rows if r.name == "pwb_img_traj_ahead")
-    return [*rows, _longer(ahead, "pwb_img_traj_ahead_3k", f"{ahead.label}_3000_steps", factor=2)]
-
-
-def _longer(spec: RunSpec, name: str, label: str, factor: int) -> RunSpec:
-    """``spec`` trained ``factor`` times as many steps, its learning-rate decay stretched to match: whether
-    the image model's under-fit, not the method, bounds its plan. One such run takes a whole CPU, so it
-    trains on two threads (the row's own setting: a two-thread run is not the one-thread run resumed)."""
-    steps = spec.steps * factor
-    swap = {"schedule.decay_steps": str(steps), "torch_threads": "2"}
-    overrides = tuple(
-        f"{o.split('=', 1)[0]}={swap[o.split('=', 1)[0]]}" if o.split("=", 1)[0] in swap else o
-        for o in spec.overrides
+    steps = 2 * ahead.steps
+    longer = dataclasses.replace(
+        ahead,
+        name="pwb_img_traj_ahead_3k",
+        label=f"{ahead.label}_{steps}_steps",
+        steps=steps,
+        overrides=_swapped(ahead.overrides, {"schedule.decay_steps": str(steps), "torch_threads": "2"}),
     )
-    return dataclasses.replace(spec, name=name, label=label, steps=steps, overrides=overrides)
+    augmented = dataclasses.replace(
+        ahead,
+        name="pwb_img_traj_ahead_aug",
+        label=f"{ahead.label}_augmented",
+        overrides=(*_swapped(ahead.overrides, {"torch_threads": "2"}), *PI0_AUGMENT_OVERRIDES),
+    )
+    return [*rows, longer, augmented]
+
+
+# pi0's training-time image augmentation (traj2action.train.augment), which the sim presets leave off.
+PI0_AUGMENT_OVERRIDES = ("augment.enabled=true",)
+
+
+def _swapped(overrides: tuple[str, ...], values: dict[str, str]) -> tuple[str, ...]:
+    """``overrides`` with the fields in ``values`` set to them where present. The plan's error studies train
+    alone on the CPU, on two threads (each row's own setting: a two-thread run is not a one-thread one
+    resumed)."""
+    return tuple(f"{k}={values[k]}" if (k := o.split("=", 1)[0]) in values else o for o in overrides)
 
 
 # Robot demos per task whose robot-only baselines ``select`` compares (issue 15: each task's baseline must

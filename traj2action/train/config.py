@@ -36,6 +36,30 @@ class ScheduleConfig:
 
 
 @frozen
+class AugmentConfig:
+    """Training-time image augmentation (``traj2action.train.augment``); the values are pi0's own training
+    (openpi), applied when ``enabled``. Cameras in ``wrist_cameras`` get the colour jitter alone."""
+
+    enabled: bool = False
+    crop_scale: float = 0.95  # side of the random crop, a fraction of the image's
+    rotate_deg: float = 5.0  # largest rotation either way
+    brightness: float = 0.3  # each factor uniform in [1 - a, 1 + a]
+    contrast: float = 0.4
+    saturation: float = 0.5
+    wrist_cameras: tuple[str, ...] = ("ego",)
+
+    def validate(self) -> AugmentConfig:
+        if not 0.0 < self.crop_scale <= 1.0:
+            raise ConfigError(f"augment.crop_scale must be in (0, 1], got {self.crop_scale}")
+        if not 0.0 <= self.rotate_deg < 90.0:
+            raise ConfigError(f"augment.rotate_deg must be in [0, 90), got {self.rotate_deg}")
+        for name in ("brightness", "contrast", "saturation"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"augment.{name} must be in [0, 1], got {getattr(self, name)}")
+        return self
+
+
+@frozen
 class DataConfig:
     """How the training mixture is drawn. Image size, cameras, chunk length and whether images or the
     environment state are loaded follow the model config, so they cannot disagree with it.
@@ -62,6 +86,7 @@ class TrainConfig:
     data: DataConfig = DataConfig()
     optim: OptimConfig = OptimConfig()
     schedule: ScheduleConfig = ScheduleConfig()
+    augment: AugmentConfig = AugmentConfig()
     steps: int = 30_000  # optimiser steps; the run stops here (resuming with more steps continues it)
     batch_size: int = 32  # global samples per optimiser step (all processes, all accumulation steps)
     grad_accum: int = 1
@@ -85,6 +110,7 @@ class TrainConfig:
 
     def validate(self) -> TrainConfig:
         self.model.validate()
+        self.augment.validate()
         for name in ("steps", "batch_size", "grad_accum", "save_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -176,11 +202,13 @@ def with_variant(cfg: TrainConfig, variant: str) -> TrainConfig:
 
 TRAIN_PRESETS: Registry = Registry("training")
 
-# The paper: pi0 base, batch 32, 1k warm-up, 160k cosine decay to 2.5e-6, frozen vision encoder.
+# The paper: pi0 base, batch 32, 1k warm-up, 160k cosine decay to 2.5e-6, frozen vision encoder, and the
+# image augmentation of pi0's training.
 TRAIN_PRESETS.register(
     "pi0",
     TrainConfig(
         model=dataclasses.replace(MODEL_PRESETS["pi0"], freeze_vision=True),
+        augment=AugmentConfig(enabled=True),
         steps=30_000,
         save_every=1_000,
     ),

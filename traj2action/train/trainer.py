@@ -30,7 +30,8 @@ from traj2action.files import FileFormatError, atomic_write, read_json, read_jso
 from traj2action.model.policy import InputError
 
 from . import checkpoint as ck
-from .config import RESUMABLE_FIELDS, TrainConfig, resolve_precision
+from .augment import augment_batch
+from .config import RESUMABLE_FIELDS, AugmentConfig, TrainConfig, resolve_precision
 from .data import TrainingData, make_dataloader
 from .optim import build_optimizer, build_scheduler
 from .rng import rng_state, seed_everything, set_rng_state
@@ -45,12 +46,21 @@ class TrainingLoss(nn.Module):
     prompts tokenized and the rows split before it (``prepare_training_batch``) so that no string and no
     data-dependent shape reaches the compiled graph."""
 
-    def __init__(self, policy: nn.Module, compile: bool = False, fixed_rows: bool = True):
+    def __init__(
+        self,
+        policy: nn.Module,
+        compile: bool = False,
+        fixed_rows: bool = True,
+        augment: AugmentConfig | None = None,
+    ):
         """``fixed_rows``: every batch has the same number of rows with actions (``beside`` mixing). If not,
         a compiled loss runs every row through every block (one graph), not the per-count row split
         (``prepare_training_batch``) that would compile a graph for each count."""
         super().__init__()
         self.policy = policy
+        self.augment = (
+            augment or AugmentConfig()
+        )  # applied here, eagerly, so the compiled graph never holds the random draws
         self.compiled = compile
         self.split_rows = fixed_rows or not compile
         self._loss = policy.compute_loss
@@ -68,6 +78,8 @@ class TrainingLoss(nn.Module):
             for key, value in batch.items():  # the checks the compiled graph leaves out
                 if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
                     raise InputError(f"training batch {key!r} contains NaN or inf")
+        if self.augment.enabled:
+            batch = augment_batch(batch, self.augment)
         return self._loss(self.policy.prepare_training_batch(batch, split_rows=self.split_rows))
 
 
@@ -311,7 +323,10 @@ def train(
         scheduler.load_state_dict(state["scheduler"])
         set_rng_state(state["rng"][min(accelerator.process_index, len(state["rng"]) - 1)])
     model, optimizer = accelerator.prepare(
-        TrainingLoss(policy, compile=cfg.compile, fixed_rows=cfg.data.mixing == "beside"), optimizer
+        TrainingLoss(
+            policy, compile=cfg.compile, fixed_rows=cfg.data.mixing == "beside", augment=cfg.augment
+        ),
+        optimizer,
     )
     loader = make_dataloader(
         data,
