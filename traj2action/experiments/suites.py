@@ -474,21 +474,30 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
         for n, lab, h, o in studies
     ]
     ahead = next(r for r in rows if r.name == "pwb_img_traj_ahead")
-    steps = 2 * ahead.steps
-    longer = dataclasses.replace(
-        ahead,
-        name="pwb_img_traj_ahead_3k",
-        label=f"{ahead.label}_{steps}_steps",
-        steps=steps,
-        overrides=_swapped(ahead.overrides, {"schedule.decay_steps": str(steps), "torch_threads": "2"}),
-    )
+    longer = [
+        _twice_as_long(image["pwb_img_baseline"], "pwb_img_baseline_3k"),
+        _twice_as_long(ahead, "pwb_img_traj_ahead_3k"),
+    ]
     augmented = dataclasses.replace(
         ahead,
         name="pwb_img_traj_ahead_aug",
         label=f"{ahead.label}_augmented",
         overrides=(*_swapped(ahead.overrides, {"torch_threads": "2"}), *PI0_AUGMENT_OVERRIDES),
     )
-    return [*rows, longer, augmented]
+    return [*rows, *longer, augmented]
+
+
+def _twice_as_long(spec: RunSpec, name: str) -> RunSpec:
+    """``spec`` trained twice the steps, its learning-rate decay stretched to match, on two threads."""
+    steps = 2 * spec.steps
+    return dataclasses.replace(
+        spec,
+        name=name,
+        label=f"{spec.label}_{steps}_steps",
+        steps=steps,
+        overrides=_swapped(spec.overrides, {"schedule.decay_steps": str(steps), "torch_threads": "2"}),
+        shared_with="",
+    )
 
 
 # pi0's training-time image augmentation (traj2action.train.augment), which the sim presets leave off.
