@@ -117,7 +117,10 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
     assert augmented.steps == ahead.steps and augmented.label == f"{ahead.label}_augmented"
     threads = {"torch_threads=1": "torch_threads=2"}
     assert augmented.overrides == (*(threads.get(o, o) for o in ahead.overrides), "augment.enabled=true")
-    assert len(plan) == 12 and len(suite_runs("plan", "cpu")) == 12 * len(SCALES["cpu"].seeds)
+    base, base_3k = plan["pwb_img_baseline"], plan["pwb_img_baseline_3k"]  # the longer run's control
+    assert base_3k.steps == 2 * base.steps and base_3k.variant == "baseline" and not base_3k.shared_with
+    assert base_3k.overrides == tuple(swapped.get(o, o) for o in base.overrides)
+    assert len(plan) == 13 and len(suite_runs("plan", "cpu")) == 13 * len(SCALES["cpu"].seeds)
 
 
 def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoints(tmp_path):
