@@ -427,6 +427,8 @@ def suite_fidelity(scale: SuiteScale) -> list[RunSpec]:
 # mostly by a rigid offset (where it goes), 1.5 cm on its training frames and 2.4 on held-out ones.
 PREFIX_BLIND_OVERRIDES = ("model.action_attends_prefix=false",)
 NO_PREFIX_DROP_OVERRIDES = ("model.traj_to_action_mask_prob=0",)
+# pi0's training-time image augmentation (traj2action.train.augment), which the sim presets leave off.
+PI0_AUGMENT_OVERRIDES = ("augment.enabled=true",)
 
 
 def suite_plan(scale: SuiteScale) -> list[RunSpec]:
@@ -496,12 +498,7 @@ def _twice_as_long(spec: RunSpec, name: str) -> RunSpec:
         label=f"{spec.label}_{steps}_steps",
         steps=steps,
         overrides=_swapped(spec.overrides, {"schedule.decay_steps": str(steps), "torch_threads": "2"}),
-        shared_with="",
     )
-
-
-# pi0's training-time image augmentation (traj2action.train.augment), which the sim presets leave off.
-PI0_AUGMENT_OVERRIDES = ("augment.enabled=true",)
 
 
 def _swapped(overrides: tuple[str, ...], values: dict[str, str]) -> tuple[str, ...]:
