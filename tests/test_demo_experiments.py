@@ -113,14 +113,16 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
     assert longer.steps == 2 * ahead.steps and longer.label == f"{ahead.label}_3000_steps"
     swapped = {"schedule.decay_steps=1500": "schedule.decay_steps=3000", "torch_threads=1": "torch_threads=2"}
     assert longer.overrides == tuple(swapped.get(o, o) for o in ahead.overrides) != ahead.overrides
-    augmented = plan["pwb_img_traj_ahead_aug"]  # the plan ahead with pi0's augmentation, on two threads
-    assert augmented.steps == ahead.steps and augmented.label == f"{ahead.label}_augmented"
-    threads = {"torch_threads=1": "torch_threads=2"}
-    assert augmented.overrides == (*(threads.get(o, o) for o in ahead.overrides), "augment.enabled=true")
     base, base_3k = plan["pwb_img_baseline"], plan["pwb_img_baseline_3k"]  # the longer run's control
     assert base_3k.steps == 2 * base.steps and base_3k.variant == "baseline" and not base_3k.shared_with
     assert base_3k.overrides == tuple(swapped.get(o, o) for o in base.overrides)
-    assert len(plan) == 13 and len(suite_runs("plan", "cpu")) == 13 * len(SCALES["cpu"].seeds)
+    threads = {"torch_threads=1": "torch_threads=2"}
+    for short, name in ((ahead, "pwb_img_traj_ahead_aug"), (base, "pwb_img_baseline_aug")):
+        augmented = plan[name]  # with pi0's augmentation, on two threads: the plan ahead and its control
+        assert augmented.steps == short.steps and augmented.label == f"{short.label}_augmented"
+        assert augmented.variant == short.variant and not augmented.shared_with
+        assert augmented.overrides == (*(threads.get(o, o) for o in short.overrides), "augment.enabled=true")
+    assert len(plan) == 14 and len(suite_runs("plan", "cpu")) == 14 * len(SCALES["cpu"].seeds)
 
 
 def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoints(tmp_path):

@@ -480,13 +480,11 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
         _twice_as_long(image["pwb_img_baseline"], "pwb_img_baseline_3k"),
         _twice_as_long(ahead, "pwb_img_traj_ahead_3k"),
     ]
-    augmented = dataclasses.replace(
-        ahead,
-        name="pwb_img_traj_ahead_aug",
-        label=f"{ahead.label}_augmented",
-        overrides=(*_swapped(ahead.overrides, {"torch_threads": "2"}), *PI0_AUGMENT_OVERRIDES),
-    )
-    return [*rows, *longer, augmented]
+    augmented = [
+        _augmented(ahead, "pwb_img_traj_ahead_aug"),
+        _augmented(image["pwb_img_baseline"], "pwb_img_baseline_aug"),
+    ]
+    return [*rows, *longer, *augmented]
 
 
 def _twice_as_long(spec: RunSpec, name: str) -> RunSpec:
@@ -498,6 +496,16 @@ def _twice_as_long(spec: RunSpec, name: str) -> RunSpec:
         label=f"{spec.label}_{steps}_steps",
         steps=steps,
         overrides=_swapped(spec.overrides, {"schedule.decay_steps": str(steps), "torch_threads": "2"}),
+    )
+
+
+def _augmented(spec: RunSpec, name: str) -> RunSpec:
+    """``spec`` trained with pi0's image augmentation (crop, rotation, colour jitter), on two threads."""
+    return dataclasses.replace(
+        spec,
+        name=name,
+        label=f"{spec.label}_augmented",
+        overrides=(*_swapped(spec.overrides, {"torch_threads": "2"}), *PI0_AUGMENT_OVERRIDES),
     )
 
 
