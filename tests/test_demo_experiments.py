@@ -117,12 +117,16 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
     assert base_3k.steps == 2 * base.steps and base_3k.variant == "baseline" and not base_3k.shared_with
     assert base_3k.overrides == tuple(swapped.get(o, o) for o in base.overrides)
     threads = {"torch_threads=1": "torch_threads=2"}
+    robot_only = plan["pwb_img_traj_ahead_robot"]  # the plan ahead without human demos, on two threads
+    assert robot_only.human == () and robot_only.robot == ahead.robot and robot_only.steps == ahead.steps
+    assert robot_only.variant == "traj2action" and not robot_only.shared_with
+    assert robot_only.overrides == tuple(threads.get(o, o) for o in ahead.overrides)
     for short, name in ((ahead, "pwb_img_traj_ahead_aug"), (base, "pwb_img_baseline_aug")):
         augmented = plan[name]  # with pi0's augmentation, on two threads: the plan ahead and its control
         assert augmented.steps == short.steps and augmented.label == f"{short.label}_augmented"
         assert augmented.variant == short.variant and not augmented.shared_with
         assert augmented.overrides == (*(threads.get(o, o) for o in short.overrides), "augment.enabled=true")
-    assert len(plan) == 14 and len(suite_runs("plan", "cpu")) == 14 * len(SCALES["cpu"].seeds)
+    assert len(plan) == 15 and len(suite_runs("plan", "cpu")) == 15 * len(SCALES["cpu"].seeds)
 
 
 def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoints(tmp_path):

@@ -435,8 +435,9 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
     """Which route of the trajectory expert reaches the actions (PWB from images, where a plan could carry
     what the observation lacks): main's image baseline, naive co-training, the paper's setting and its
     plan-blind control (shared, trained once), then the studies above. Read the paper's setting against
-    the control (what the plan adds), and each prefix-blind run against the other (what human data add
-    when the scene reaches the actions only through the trajectory expert)."""
+    the control (what the plan adds), each prefix-blind run against the other (what human data add
+    when the scene reaches the actions only through the trajectory expert), and the plan ahead against it
+    without human demos (what human data add to the plan)."""
     image = {s.name: s for s in _image_runs(scale)}  # main's image rows, built once
     shared = ("pwb_img_baseline", "pwb_img_naive", "pwb_img_traj_human", "pwb_img_traj_blind")
     main = [dataclasses.replace(image[n], shared_with="main") for n in shared]
@@ -476,6 +477,14 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
         for n, lab, h, o in studies
     ]
     ahead = next(r for r in rows if r.name == "pwb_img_traj_ahead")
+    # The plan ahead without human demos, on two threads: whether human data make the plan more accurate.
+    robot_only = dataclasses.replace(
+        ahead,
+        name="pwb_img_traj_ahead_robot",
+        label="traj_expert_robot_only_plan_ahead",
+        human=(),
+        overrides=_swapped(ahead.overrides, {"torch_threads": "2"}),
+    )
     longer = [
         _twice_as_long(image["pwb_img_baseline"], "pwb_img_baseline_3k"),
         _twice_as_long(ahead, "pwb_img_traj_ahead_3k"),
@@ -484,7 +493,7 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
         _augmented(ahead, "pwb_img_traj_ahead_aug"),
         _augmented(image["pwb_img_baseline"], "pwb_img_baseline_aug"),
     ]
-    return [*rows, *longer, *augmented]
+    return [*rows, robot_only, *longer, *augmented]
 
 
 def _twice_as_long(spec: RunSpec, name: str) -> RunSpec:
