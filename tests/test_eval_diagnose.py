@@ -252,6 +252,9 @@ def test_plan_errors_by_hand():
     assert shifted["start_cm"].item() == pytest.approx(2.0, abs=1e-4)
     assert shifted["offset_cm"].item() == pytest.approx(2.0, abs=1e-4)
     assert shifted["shape_cm"].item() == pytest.approx(0.0, abs=1e-4)
+    signed = [shifted[f"offset_{a}_cm"].item() for a in "xyz"]
+    assert signed == pytest.approx([0.0, 0.0, 2.0], abs=1e-4)  # which way: up
+    assert dg.plan_errors(true - 0.02, true, pad)["offset_x_cm"].item() == pytest.approx(-2.0, abs=1e-4)
     assert e["plan_jitter_cm"].item() == pytest.approx(6.0, abs=1e-4)  # |0 - 2*3 + 0| over one real d2
     assert e["ground_truth_jitter_cm"].item() == pytest.approx(0.0, abs=1e-4)
     all_pad = dg.plan_errors(plan, true, torch.ones(1, 4, dtype=torch.bool))

@@ -22,8 +22,9 @@ the checkpoint was **not** trained on: on training episodes every figure looks b
     The sampled plan against the ground-truth trajectory over its non-padded steps: ``ade_cm`` (mean
     distance), ``fde_cm`` (at the last non-padded step), ``start_cm`` (the first point against where the
     robot is), ``offset_cm`` and ``shape_cm`` (the plan's mean offset from the truth, and the distance left
-    once it is removed: a plan of the right shape in the wrong place, or the reverse), and ``plan_jitter_cm`` vs
-    ``ground_truth_jitter_cm`` (mean norm of the second difference of the points: a jagged random walk
+    once it is removed: a plan of the right shape in the wrong place, or the reverse; ``offset_{x,y,z}_cm``
+    say which way, signed and averaged over frames, so a bias shows where the norm averages a spread), and
+    ``plan_jitter_cm`` vs ``ground_truth_jitter_cm`` (mean norm of the second difference of the points: a jagged random walk
     shows as a jitter far above the ground truth's). ``plan_action_agreement`` compares, on robot frames,
     the end-effector path the sampled actions imply (trajectory state + summed position deltas; action k
     ends at trajectory point k, docs/data.md, the one clock) with the sampled plan, and the same for the dataset's
@@ -99,6 +100,7 @@ UNITS = {
     "start_cm": "cm, distance of the plan's first point and the ground truth's (where the robot is)",
     "offset_cm": "cm, norm of the plan's mean offset from the ground truth over non-padded steps",
     "shape_cm": "cm, ade_cm once that mean offset is taken off the plan",
+    "offset_xyz_cm": "cm, that mean offset's world x / y / z, signed (plan minus ground truth)",
     "jitter_cm": "cm, mean norm of the second difference of consecutive points (non-padded)",
     "agreement_cm": "cm, distance of start + summed action position deltas and the trajectory, per point",
     "velocity_rms": "normalised units per unit flow time, rms over samples, the 7 action dims, H steps",
@@ -299,6 +301,7 @@ def plan_errors(plan: Tensor, true: Tensor, is_pad: Tensor) -> dict[str, Tensor]
         "start_cm": torch.where(n > 0, dist[:, 0], nan),
         "offset_cm": torch.where(n > 0, offset.norm(dim=-1) * 100, nan),
         "shape_cm": torch.where(n > 0, shape, nan),
+        **{f"offset_{a}_cm": torch.where(n > 0, offset[:, i] * 100, nan) for i, a in enumerate("xyz")},
         "plan_jitter_cm": jitter(plan.float()),
         "ground_truth_jitter_cm": jitter(true),
     }
@@ -717,6 +720,7 @@ def _report(
                 "start_cm": UNITS["start_cm"],
                 "offset_cm": UNITS["offset_cm"],
                 "shape_cm": UNITS["shape_cm"],
+                **{f"offset_{a}_cm": UNITS["offset_xyz_cm"] for a in "xyz"},
                 "plan_jitter_cm": UNITS["jitter_cm"],
                 "ground_truth_jitter_cm": UNITS["jitter_cm"],
                 "plan_action_agreement": UNITS["agreement_cm"],
@@ -728,6 +732,9 @@ def _report(
             "start_cm",
             "offset_cm",
             "shape_cm",
+            "offset_x_cm",
+            "offset_y_cm",
+            "offset_z_cm",
             "plan_jitter_cm",
             "ground_truth_jitter_cm",
         )
