@@ -24,8 +24,8 @@ the checkpoint was **not** trained on: on training episodes every figure looks b
     robot is), ``offset_cm`` and ``shape_cm`` (the plan's mean offset from the truth, and the distance left
     once it is removed: a plan of the right shape in the wrong place, or the reverse; ``offset_{x,y,z}_cm``
     say which way, signed and averaged over frames, so a bias shows where the norm averages a spread), and
-    ``plan_jitter_cm`` vs ``ground_truth_jitter_cm`` (mean norm of the second difference of the points: a jagged random walk
-    shows as a jitter far above the ground truth's). ``plan_action_agreement`` compares, on robot frames,
+    ``plan_jitter_cm`` vs ``ground_truth_jitter_cm`` (mean norm of the second difference of the points: a
+    jagged random walk shows as a jitter far above the ground truth's). ``plan_action_agreement`` compares, on robot frames,
     the end-effector path the sampled actions imply (trajectory state + summed position deltas; action k
     ends at trajectory point k, docs/data.md, the one clock) with the sampled plan, and the same for the dataset's
     actions and trajectory as the floor the data allow.
@@ -732,9 +732,7 @@ def _report(
             "start_cm",
             "offset_cm",
             "shape_cm",
-            "offset_x_cm",
-            "offset_y_cm",
-            "offset_z_cm",
+            *(f"offset_{a}_cm" for a in "xyz"),
             "plan_jitter_cm",
             "ground_truth_jitter_cm",
         )

@@ -483,7 +483,7 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
         name="pwb_img_traj_ahead_robot",
         label="traj_expert_robot_only_plan_ahead",
         human=(),
-        overrides=_swapped(ahead.overrides, {"torch_threads": "2"}),
+        overrides=_alone(ahead.overrides),
     )
     longer = [
         _twice_as_long(image["pwb_img_baseline"], "pwb_img_baseline_3k"),
@@ -504,7 +504,7 @@ def _twice_as_long(spec: RunSpec, name: str) -> RunSpec:
         name=name,
         label=f"{spec.label}_{steps}_steps",
         steps=steps,
-        overrides=_swapped(spec.overrides, {"schedule.decay_steps": str(steps), "torch_threads": "2"}),
+        overrides=_alone(spec.overrides, {"schedule.decay_steps": str(steps)}),
     )
 
 
@@ -514,14 +514,14 @@ def _augmented(spec: RunSpec, name: str) -> RunSpec:
         spec,
         name=name,
         label=f"{spec.label}_augmented",
-        overrides=(*_swapped(spec.overrides, {"torch_threads": "2"}), *PI0_AUGMENT_OVERRIDES),
+        overrides=(*_alone(spec.overrides), *PI0_AUGMENT_OVERRIDES),
     )
 
 
-def _swapped(overrides: tuple[str, ...], values: dict[str, str]) -> tuple[str, ...]:
-    """``overrides`` with the fields in ``values`` set to them where present. The plan's error studies train
-    alone on the CPU, on two threads (each row's own setting: a two-thread run is not a one-thread one
-    resumed)."""
+def _alone(overrides: tuple[str, ...], values: dict[str, str] | None = None) -> tuple[str, ...]:
+    """``overrides`` of a plan study trained alone on the CPU: on two threads (each row's own setting: a
+    two-thread run is not a one-thread one resumed), and the fields in ``values`` set where present."""
+    values = {"torch_threads": "2", **(values or {})}
     return tuple(f"{k}={values[k]}" if (k := o.split("=", 1)[0]) in values else o for o in overrides)
 
 
