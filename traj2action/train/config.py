@@ -107,9 +107,15 @@ class TrainConfig:
     # CPU after about a minute of compiling (docs/training.md); off for tiny runs and tests, where compiling
     # dominates.
     compile: bool = False
+    # A vision tower pretrained on simulated frames (``traj2action pretrain-vision`` writes the folder) that
+    # a fresh run starts from, the small presets' stand-in for pi0's pretrained SigLIP; "" starts from
+    # scratch. A resumed run reads its own checkpoint, not this.
+    init_vision: str = ""
 
     def validate(self) -> TrainConfig:
         self.model.validate()
+        if self.init_vision and not self.model.use_images:
+            raise ConfigError("init_vision is set but the model reads no images")
         self.augment.validate()
         for name in ("steps", "batch_size", "grad_accum", "save_every", "log_every"):
             if getattr(self, name) < 1:

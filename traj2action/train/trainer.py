@@ -218,7 +218,12 @@ def _restore(cfg: TrainConfig, run_dir: Path, data: TrainingData):
 
     latest = ck.latest_checkpoint(run_dir)
     if latest is None:
-        return build_policy(cfg.model, data.stats), None, 0, None
+        policy = build_policy(cfg.model, data.stats)
+        if cfg.init_vision:
+            from traj2action.train.vision import init_vision
+
+            init_vision(policy, cfg.init_vision)
+        return policy, None, 0, None
     ck.verify_checkpoint(latest, checksums=True)  # same-size corruption is refused, not resumed from
     state = ck.load_training_state(latest)
     return load_pretrained(latest / ck.PRETRAINED), state, int(state["step"]), latest
