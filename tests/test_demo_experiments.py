@@ -126,7 +126,35 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
         assert augmented.steps == short.steps and augmented.label == f"{short.label}_augmented"
         assert augmented.variant == short.variant and not augmented.shared_with
         assert augmented.overrides == (*(threads.get(o, o) for o in short.overrides), "augment.enabled=true")
-    assert len(plan) == 15 and len(suite_runs("plan", "cpu")) == 15 * len(SCALES["cpu"].seeds)
+    for short, name in (
+        (base, "pwb_img_baseline_pv"),
+        (ahead, "pwb_img_traj_ahead_pv"),
+        (robot_only, "pwb_img_traj_ahead_robot_pv"),
+    ):
+        pv = plan[name]  # from the pretrained tower, on main's one thread: the run but for its start
+        assert pv.vision is not None and pv.vision == plan["pwb_img_baseline_pv"].vision
+        assert (pv.variant, pv.human, pv.steps) == (short.variant, short.human, short.steps)
+        assert pv.overrides == (base.overrides if short is base else ahead.overrides) and not pv.shared_with
+    seeds = {d.seed for d in plan["pwb_img_baseline_pv"].vision.data}
+    assert not seeds & {
+        d.seed for s in plan.values() for d in (*s.robot, *s.human)
+    }  # never a training layout
+    assert len(plan) == 18 and len(suite_runs("plan", "cpu")) == 18 * len(SCALES["cpu"].seeds)
+
+
+def test_the_pretrained_vision_rows_start_from_one_tower(tmp_path):
+    from traj2action.train.vision import CONFIG
+
+    only = ["pwb_img_baseline_pv", "pwb_img_traj_ahead_robot_pv"]
+    result = run_suite(
+        "plan", tmp_path, "tiny", only=only, results_md=tmp_path / "results.md", progress=False
+    )
+    assert [r["run"] for r in result["rows"]] == only
+    (tower,) = (p for p in (tmp_path / "vision").iterdir() if p.name != ".locks")
+    assert (tower / CONFIG).is_file() and not tower.name.endswith(".partial")
+    for run in only:
+        train_cfg = json.loads((tmp_path / "plan" / "runs" / run / "train_config.json").read_text())
+        assert train_cfg["init_vision"] == str(tower)
 
 
 def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoints(tmp_path):

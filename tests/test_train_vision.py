@@ -28,7 +28,9 @@ from traj2action.train.vision import (
 )
 
 TINY = MODEL_PRESETS["tiny"]
-FAST = VisionPretrainConfig(steps=3, batch_size=4, eval_batches=1, warmup_steps=1, torch_threads=1, bf16=False)
+FAST = VisionPretrainConfig(
+    steps=3, batch_size=4, eval_batches=1, warmup_steps=1, torch_threads=1, bf16=False
+)
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +75,9 @@ def test_pretrain_writes_the_tower_and_its_errors(pretrained, data):
 def test_the_tower_learns_and_a_fresh_policy_starts_from_it_exactly(pretrained):
     out, _, scratch = pretrained
     saved = load_file(str(out / WEIGHTS))
-    assert not torch.equal(saved["patch_embedding.weight"], scratch["patch_embedding.weight"])  # gradients flowed
+    assert not torch.equal(
+        saved["patch_embedding.weight"], scratch["patch_embedding.weight"]
+    )  # gradients flowed
     policy = build_policy(TINY, unit_stats(TINY))
     init_vision(policy, out)
     for k, v in policy.vision.state_dict().items():
@@ -110,7 +114,7 @@ def test_another_tower_or_a_broken_folder_is_refused(pretrained, tmp_path):
 
 def test_bad_inputs_are_named(pretrained, data):
     out, _, _ = pretrained
-    with pytest.raises(ConfigError, match="no observation.environment_state"):
+    with pytest.raises(ConfigError, match=r"no observation\.environment_state"):
         pretrain_vision(TINY, FAST, [data["no_env"]], data["root"] / "x", progress=False)
     with pytest.raises(FileExistsError, match="exists"):
         pretrain_vision(TINY, FAST, [data["robot"]], out, progress=False)

@@ -64,6 +64,7 @@ def _run(args: argparse.Namespace) -> int:
             human = sum(d.episodes for d in spec.human)
             robot = sum(d.episodes for d in spec.robot)
             shared = f" (run of {spec.shared_with})" if spec.shared_with else ""
+            shared += f" from {spec.vision.name}" if spec.vision else ""
             row = recorded.get(spec.name)
             status = f"{100 * row['score']:5.1f}" if row else "    -"
             print(

@@ -64,6 +64,42 @@ class DataSpec:
         )
 
 
+@frozen
+class VisionSpec:
+    """A vision tower pretrained on simulated frames (``traj2action pretrain-vision``) that runs start from:
+    the datasets whose frames it regresses body positions on, and how long."""
+
+    data: tuple[DataSpec, ...]
+    steps: int = 3000
+    seed: int = 0
+
+    @property
+    def name(self) -> str:
+        return "vision_" + "+".join(d.name for d in self.data) + f"_{self.steps}steps_s{self.seed}"
+
+
+def ensure_vision(
+    vision_root: Path, data_root: Path, spec: VisionSpec, preset: str, progress: bool = True
+) -> Path:
+    """The pretrained tower of ``spec`` for ``preset``'s model under ``vision_root``, pretrained unless a
+    finished one is there (its folder appears only when complete)."""
+    from traj2action.train.config import TRAIN_PRESETS
+    from traj2action.train.vision import CONFIG, VisionPretrainConfig, pretrain_vision
+
+    data = [ensure_dataset(data_root, d, progress) for d in spec.data]
+    out = Path(vision_root) / f"{preset}_{spec.name}"
+    with locked(Path(vision_root) / LOCKS / out.name):
+        if (out / CONFIG).is_file():
+            return out
+        partial = out.with_name(out.name + ".partial")
+        if partial.exists():
+            shutil.rmtree(partial)
+        cfg = VisionPretrainConfig(steps=spec.steps, seed=spec.seed)
+        pretrain_vision(TRAIN_PRESETS[preset].model, cfg, data, partial, progress=progress)
+        partial.rename(out)
+    return out
+
+
 # Studies beyond the paper, chosen on PWB's validation configurations (docs/results.md, thirteenth session):
 # the plan runs ahead of the actions in flow time and lives in the environment state's endpoint frame.
 PLAN_AHEAD_ENDPOINT = ("model.trajectory_time_lead=0.5", "model.trajectory_frame=endpoint")
@@ -95,6 +131,8 @@ class RunSpec:
     # The experiment that owns this run when several share it (e.g. scaling's 0-human point is main's
     # robot-only run): it is trained and evaluated once, in that experiment's runs folder.
     shared_with: str = ""
+    # A pretrained vision tower the run starts from (``init_vision``); None: from scratch.
+    vision: VisionSpec | None = None
 
 
 def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Path:
@@ -155,6 +193,11 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
     """Train the run (or resume it, or skip it if finished); returns its run directory."""
     robot = [ensure_dataset(data_root, d, progress) for d in spec.robot]
     human = [ensure_dataset(data_root, d, progress) for d in spec.human]
+    if spec.vision is not None:
+        tower = ensure_vision(
+            Path(data_root).parent / "vision", data_root, spec.vision, spec.preset, progress
+        )
+        spec = dataclasses.replace(spec, overrides=(*spec.overrides, f"init_vision={tower}"))
     out = Path(runs_root) / spec.name
     with locked(Path(runs_root) / LOCKS / spec.name):  # a run two suites share trains once
         return _train_unless_finished(spec, robot, human, out, progress)

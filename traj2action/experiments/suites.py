@@ -13,7 +13,7 @@ from collections.abc import Callable
 from traj2action.config import frozen
 from traj2action.constants import TASKS
 
-from .pipeline import PLAN_AHEAD_ENDPOINT, PLAN_EXECUTED_OVERRIDES, DataSpec, RunSpec, Scale
+from .pipeline import PLAN_AHEAD_ENDPOINT, PLAN_EXECUTED_OVERRIDES, DataSpec, RunSpec, Scale, VisionSpec
 
 
 @frozen
@@ -44,6 +44,10 @@ class SuiteScale(Scale):
     # How the simulated human reaches for an object (traj2action.sim.experts.HUMAN_REACHES): "hover" as a
     # gripper must, or "direct", in one arc as people do (docs/simulation.md).
     human_reach: str = "hover"
+    # The pretrained vision tower's corpus (robot and human episodes of seeds no training set uses) and its
+    # steps: the plan suite's "_pv" rows start from it (traj2action.train.vision says why).
+    vision_demos: int = 60
+    vision_steps: int = 3000
 
 
 SCALES = {
@@ -88,6 +92,8 @@ SCALES = {
         overrides=("save_every=2",),
         image_preset="tiny",  # the image rows too (the defaults train the full image preset 1,500 steps)
         image_steps=2,
+        vision_demos=2,
+        vision_steps=2,
     ),
 }
 
@@ -493,7 +499,30 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
         _augmented(ahead, "pwb_img_traj_ahead_aug"),
         _augmented(image["pwb_img_baseline"], "pwb_img_baseline_aug"),
     ]
-    return [*rows, robot_only, *longer, *augmented]
+    # From a vision tower pretrained on other simulated frames, the stand-in for pi0's pretrained backbone:
+    # the baseline, the plan ahead, and the plan ahead without human demos, on one thread each as main's.
+    tower = _vision(scale)
+    pretrained = [
+        dataclasses.replace(
+            r, name=f"{r.name}_pv", label=f"{r.label}_pretrained_vision", overrides=o, vision=tower
+        )
+        for r, o in (
+            (image["pwb_img_baseline"], image["pwb_img_baseline"].overrides),
+            (ahead, ahead.overrides),
+            (robot_only, ahead.overrides),
+        )
+    ]
+    return [*rows, robot_only, *longer, *augmented, *pretrained]
+
+
+def _vision(scale: SuiteScale) -> VisionSpec:
+    """The plan suite's pretrained tower: PWB robot and human frames from seeds 20 and 21 (training sets use
+    0 and 1, held-out sets 7 and 9), so the tower never sees a training or evaluation layout."""
+    data = tuple(
+        dataclasses.replace(_data("pwb", who, scale.vision_demos, scale), seed=seed)
+        for who, seed in (("robot", 20), ("human", 21))
+    )
+    return VisionSpec(data=data, steps=scale.vision_steps)
 
 
 def _twice_as_long(spec: RunSpec, name: str) -> RunSpec:
