@@ -105,9 +105,7 @@ def _environment_dim(roots: Sequence[str | Path]) -> int:
 def _frames(model: ModelConfig, roots: Sequence[str | Path], env_dim: int):
     """Every frame of ``roots`` with its images and environment state, through the training loader."""
     from traj2action.data.loader import LoaderConfig, TrajectoryDataset
-    from traj2action.train.data import _open
 
-    datasets = [_open(r, 512) for r in roots]
     cfg = LoaderConfig(
         image_size=model.vision.image_size,
         cameras=tuple(model.cameras),
@@ -115,7 +113,7 @@ def _frames(model: ModelConfig, roots: Sequence[str | Path], env_dim: int):
         images=True,
         use_environment_state=True,
     )
-    samples = TrajectoryDataset(datasets, cfg)
+    samples = TrajectoryDataset(roots, cfg)
     if samples.env_dim != env_dim:
         raise ConfigError(f"{roots}: environment state of {samples.env_dim} numbers, expected {env_dim}")
     return samples
