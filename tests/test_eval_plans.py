@@ -10,7 +10,7 @@ import torch
 
 from traj2action import constants as C
 from traj2action.cli.main import main
-from traj2action.config import override
+from traj2action.config import ConfigError, override
 from traj2action.eval.evaluate import EvalConfig, evaluate_checkpoint
 from traj2action.eval.plans import NoisePlanPolicy, OraclePlanPolicy
 from traj2action.model import MODEL_PRESETS, build_policy, save_pretrained, unit_stats
@@ -89,6 +89,26 @@ def test_oracle_plans_refuse_batches_bad_plans_and_the_baseline():
         OraclePlanPolicy(_policy("baseline"), lambda: bad)
 
 
+def test_the_plan_noise_scale_scales_the_plans_initial_noise_and_nothing_else():
+    policy = _policy()
+    obs, noise = _observation(policy), _noise(policy)
+    half = {"action": noise["action"], "trajectory": 0.5 * noise["trajectory"]}
+    unscaled = policy.sample(obs, noise=half)
+    policy.cfg = override(policy.cfg, ["trajectory_noise_scale=0.5"])
+    scaled = policy.sample(obs, noise=noise)
+    for key in ("action", "trajectory"):
+        assert torch.equal(scaled[key], unscaled[key]), key
+    policy.cfg = override(policy.cfg, ["trajectory_noise_scale=0"])
+    zero = policy.sample(obs, noise=noise)
+    assert torch.equal(
+        zero["trajectory"],
+        policy.sample(obs, noise={**noise, "trajectory": 0 * noise["trajectory"]})["trajectory"],
+    )
+    assert not torch.equal(zero["trajectory"], scaled["trajectory"])
+    with pytest.raises(ConfigError, match="trajectory_noise_scale must be finite and >= 0"):
+        override(policy.cfg, ["trajectory_noise_scale=-0.1"]).validate()
+
+
 def _run(tmp_path, variant):
     """A run folder with one complete checkpoint of an untrained tiny ``variant``."""
     policy, run = _policy(variant), tmp_path / variant
@@ -109,6 +129,10 @@ def test_eval_with_the_oracle_plan_records_it_and_refuses_what_it_cannot_do(tmp_
         == 0
     )
     assert json.loads((tmp_path / "pp" / "report.json").read_text())["config"]["plan_positions"] is True
+    assert saved["config"]["plan_noise_scale"] == 1.0  # the checkpoint's own setting, as used
+    out = str(tmp_path / "ns")
+    assert main([*args, "--plan-noise-scale", "0", "--videos", "0", "--out", out, "--no-progress"]) == 0
+    assert json.loads((tmp_path / "ns" / "report.json").read_text())["config"]["plan_noise_scale"] == 0.0
     capsys.readouterr()
     with pytest.raises(ValueError, match="one-pick tasks"):
         evaluate_checkpoint(ckpt, "srp", tmp_path / "srp", cfg, progress=False)

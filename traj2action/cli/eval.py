@@ -65,6 +65,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="execute the plan's positions: the action chunk's position deltas are the plan's steps, the "
         "action expert gives rotation and gripper (model.plan_positions; default: the checkpoint's)",
     )
+    p.add_argument(
+        "--plan-noise-scale",
+        type=float,
+        help="scale of the plan's initial noise: 1 samples the learned distribution, 0 its likeliest path "
+        "(model.trajectory_noise_scale; default: the checkpoint's)",
+    )
     p.add_argument("--max-steps", type=int, help="actions per trial (default: the task's time limit)")
     p.add_argument("--videos", type=int, default=3, help="trials recorded as mp4")
     p.add_argument("--seed", type=int, default=0)
@@ -88,6 +94,7 @@ def _run(args: argparse.Namespace) -> int:
         videos=args.videos,
         plan=args.plan,
         plan_positions=args.plan_positions,
+        plan_noise_scale=args.plan_noise_scale,
         layouts=args.layouts,
     )
     out = args.out or Path(args.checkpoint) / f"eval_{args.task}"

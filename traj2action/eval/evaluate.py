@@ -58,6 +58,8 @@ class EvalConfig:
     # Execute the plan's positions (model.plan_positions) or not; None: as the checkpoint says (the report
     # records the setting used).
     plan_positions: bool | None = None
+    # The plan's initial-noise scale (model.trajectory_noise_scale); None: as the checkpoint says.
+    plan_noise_scale: float | None = None
     # A simulated dataset folder: trial k starts as its episode k did (layout and start pose) instead of
     # configuration k of ``split``, to score a policy on its own training layouts (a policy that fails
     # there is under-fitted or broken, not short of data).
@@ -263,10 +265,17 @@ def evaluate_checkpoint(
     summary_in = ck.load_data_summary(path)
     check_trained_for(task, summary_in.get("tasks"), str(path))
     policy = load_policy(path)
-    if cfg.plan_positions is not None:  # an inference-only field: the weights do not depend on it
-        policy.cfg = dataclasses.replace(policy.cfg, plan_positions=cfg.plan_positions).validate()
+    inference = {"plan_positions": cfg.plan_positions, "trajectory_noise_scale": cfg.plan_noise_scale}
+    if any(
+        v is not None for v in inference.values()
+    ):  # inference-only fields: the weights do not depend on them
+        chosen = {k: v for k, v in inference.items() if v is not None}
+        policy.cfg = dataclasses.replace(policy.cfg, **chosen).validate()
     mcfg = policy.cfg
-    cfg = dataclasses.replace(cfg, plan_positions=mcfg.plan_positions)  # the report says what was executed
+    # the report says what was executed
+    cfg = dataclasses.replace(
+        cfg, plan_positions=mcfg.plan_positions, plan_noise_scale=mcfg.trajectory_noise_scale
+    )
     check_plan(cfg.plan, mcfg, task)
     if (
         cfg.control_hz is None

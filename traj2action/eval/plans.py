@@ -56,6 +56,8 @@ def sample_with_trajectory(
     drop = torch.ones(b, dtype=torch.bool, device=dev) if drop_prefix else None
     x_act = noise_action.to(dev, torch.float32)
     x_traj = noise_trajectory.to(dev, torch.float32) if cfg.has_trajectory_expert else None
+    if mode == "plan" and x_traj is not None:  # as ``sample`` starts its plan (model.trajectory_noise_scale)
+        x_traj = x_traj * cfg.trajectory_noise_scale
     dt = -1.0 / steps
     for k in range(steps):
         tk = 1.0 + k * dt

@@ -138,6 +138,11 @@ class ModelConfig:
     # session). Inference only: training is unchanged.
     plan_positions: bool = False
     plan_step_limit_m: float = 0.03
+    # Inference only: the plan's initial noise is this times a standard normal draw (an explicit ``noise``
+    # too). 1 samples the learned distribution; below 1 samples nearer its likeliest path (0: the flow's
+    # path from the mean noise), for a plan that guides actions rather than one path among many. Training
+    # is unchanged.
+    trajectory_noise_scale: float = 1.0
     trajectory_loss_weight: float = 1.0
     action_loss_weight: float = 1.0
     loss_on_padding: bool = True
@@ -211,6 +216,10 @@ class ModelConfig:
             )
         if not 0.0 < self.plan_step_limit_m < float("inf"):
             raise ConfigError(f"plan_step_limit_m must be finite and > 0, got {self.plan_step_limit_m}")
+        if not 0.0 <= self.trajectory_noise_scale < float("inf"):
+            raise ConfigError(
+                f"trajectory_noise_scale must be finite and >= 0, got {self.trajectory_noise_scale}"
+            )
         if self.plan_positions and not self.has_trajectory_expert:
             raise ConfigError(
                 f"plan_positions needs a trajectory expert's plan; variant {self.variant!r} has none"

@@ -628,6 +628,8 @@ class Traj2ActionPolicy(nn.Module):
             if tuple(noise[key].shape) != shape:
                 raise InputError(f"noise[{key!r}] has shape {tuple(noise[key].shape)}, expected {shape}")
             out[key] = noise[key].to(dev, torch.float32)
+        if "trajectory" in out and cfg.trajectory_noise_scale != 1.0:
+            out["trajectory"] = out["trajectory"] * cfg.trajectory_noise_scale
         return out["action"], out.get("trajectory")
 
 
