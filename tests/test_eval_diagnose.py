@@ -257,7 +257,13 @@ def test_plan_errors_by_hand():
     assert dg.plan_errors(true - 0.02, true, pad)["offset_x_cm"].item() == pytest.approx(-2.0, abs=1e-4)
     assert e["plan_jitter_cm"].item() == pytest.approx(6.0, abs=1e-4)  # |0 - 2*3 + 0| over one real d2
     assert e["ground_truth_jitter_cm"].item() == pytest.approx(0.0, abs=1e-4)
-    all_pad = dg.plan_errors(plan, true, torch.ones(1, 4, dtype=torch.bool))
+    first = dg.plan_errors(plan, true, pad, executed=2)  # steps 0-1: the kink is horizontal (y)
+    assert first["executed_ade_cm"].item() == pytest.approx(1.5, abs=1e-4)
+    assert first["executed_horizontal_cm"].item() == pytest.approx(1.5, abs=1e-4)
+    assert shifted["ade_cm"].item() == pytest.approx(2.0, abs=1e-4) and "executed_ade_cm" not in shifted
+    high = dg.plan_errors(true + torch.tensor([0.0, 0.0, 0.02]), true, pad, executed=2)
+    assert high["executed_horizontal_cm"].item() == pytest.approx(0.0, abs=1e-4)  # 2 cm high: none sideways
+    all_pad = dg.plan_errors(plan, true, torch.ones(1, 4, dtype=torch.bool), executed=2)
     assert all(torch.isnan(v).all() for v in all_pad.values())
 
 

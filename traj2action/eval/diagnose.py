@@ -25,7 +25,11 @@ the checkpoint was **not** trained on: on training episodes every figure looks b
     once it is removed: a plan of the right shape in the wrong place, or the reverse; ``offset_{x,y,z}_cm``
     say which way, signed and averaged over frames, so a bias shows where the norm averages a spread), and
     ``plan_jitter_cm`` vs ``ground_truth_jitter_cm`` (mean norm of the second difference of the points: a
-    jagged random walk shows as a jitter far above the ground truth's). ``plan_action_agreement`` compares, on robot frames,
+    jagged random walk shows as a jitter far above the ground truth's). ``executed_ade_cm`` and
+    ``executed_horizontal_cm`` score only the points the evaluation executes (``feedback_horizon_s``, 1 s
+    of each chunk), in all three axes and in the world's horizontal plane: over a 5 s chunk the ADE is
+    mostly when the arm gets somewhere (a state policy's plan, which never topples PWB's bottle, is as far
+    off as an image policy's), where the executed horizontal error is where the gripper comes down. ``plan_action_agreement`` compares, on robot frames,
     the end-effector path the sampled actions imply (trajectory state + summed position deltas; action k
     ends at trajectory point k, docs/data.md, the one clock) with the sampled plan, and the same for the dataset's
     actions and trajectory as the floor the data allow.
@@ -101,6 +105,8 @@ UNITS = {
     "offset_cm": "cm, norm of the plan's mean offset from the ground truth over non-padded steps",
     "shape_cm": "cm, ade_cm once that mean offset is taken off the plan",
     "offset_xyz_cm": "cm, that mean offset's world x / y / z, signed (plan minus ground truth)",
+    "executed_ade_cm": "cm, ade_cm over the steps evaluation executes (feedback_horizon_s of the chunk)",
+    "executed_horizontal_cm": "cm, the same in the world's horizontal plane (x, y)",
     "jitter_cm": "cm, mean norm of the second difference of consecutive points (non-padded)",
     "agreement_cm": "cm, distance of start + summed action position deltas and the trajectory, per point",
     "velocity_rms": "normalised units per unit flow time, rms over samples, the 7 action dims, H steps",
@@ -269,8 +275,9 @@ def chunk_phase(action: Tensor, window: int) -> Tensor:
     return torch.where(closed[:, 0], 2, phase)
 
 
-def plan_errors(plan: Tensor, true: Tensor, is_pad: Tensor) -> dict[str, Tensor]:
-    """Per sample (B,), NaN where undefined: ade_cm, fde_cm, plan_jitter_cm, ground_truth_jitter_cm.
+def plan_errors(plan: Tensor, true: Tensor, is_pad: Tensor, executed: int | None = None) -> dict[str, Tensor]:
+    """Per sample (B,), NaN where undefined: ade_cm, fde_cm, plan_jitter_cm, ground_truth_jitter_cm, and
+    with ``executed`` (steps) the errors over the first ``executed`` real steps.
 
     Padding only ever follows the real steps (a chunk runs past the episode end), so the real steps are
     the first ``n`` and a second difference is real when its last point is.
@@ -295,9 +302,17 @@ def plan_errors(plan: Tensor, true: Tensor, is_pad: Tensor) -> dict[str, Tensor]
     err = (plan.float() - true) * valid[..., None]  # (B, L, 3)
     offset = err.sum(1) / n.clamp(min=1)[:, None]  # (B, 3)
     shape = ((plan.float() - offset[:, None] - true).norm(dim=-1) * 100 * valid).sum(1) / n.clamp(min=1)
+    executed_errors = {}
+    if executed is not None:
+        first = valid & (torch.arange(valid.shape[1], device=valid.device) < executed)  # (B, L)
+        k = first.sum(1)
+        flat = (plan.float() - true)[..., :2].norm(dim=-1) * 100
+        for name, d in (("executed_ade_cm", dist), ("executed_horizontal_cm", flat)):
+            executed_errors[name] = torch.where(k > 0, (d * first).sum(1) / k.clamp(min=1), nan)
     return {
         "ade_cm": ade,
         "fde_cm": fde,
+        **executed_errors,
         "start_cm": torch.where(n > 0, dist[:, 0], nan),
         "offset_cm": torch.where(n > 0, offset.norm(dim=-1) * 100, nan),
         "shape_cm": torch.where(n > 0, shape, nan),
@@ -657,7 +672,9 @@ def diagnose(
             out = policy.sample(batch, noise=noise, num_steps=steps, autocast_dtype=dtype)
             plan = out.get("trajectory")
             if plan is not None:
-                errors = plan_errors(plan, batch[C.TRAJECTORY], batch[C.TRAJECTORY_IS_PAD])
+                errors = plan_errors(
+                    plan, batch[C.TRAJECTORY], batch[C.TRAJECTORY_IS_PAD], _feedback_horizon(mcfg, cfg)
+                )
                 acc.add(f"plan_quality.{kind}", errors)
             shown = sum(e["embodiment"] == kind for e in examples)
             for j in range(min(cfg.plot_samples - shown, len(idx))):
@@ -717,6 +734,8 @@ def _report(
             "units": {
                 "ade_cm": UNITS["ade_cm"],
                 "fde_cm": UNITS["fde_cm"],
+                "executed_ade_cm": UNITS["executed_ade_cm"],
+                "executed_horizontal_cm": UNITS["executed_horizontal_cm"],
                 "start_cm": UNITS["start_cm"],
                 "offset_cm": UNITS["offset_cm"],
                 "shape_cm": UNITS["shape_cm"],
@@ -729,6 +748,8 @@ def _report(
         names = (
             "ade_cm",
             "fde_cm",
+            "executed_ade_cm",
+            "executed_horizontal_cm",
             "start_cm",
             "offset_cm",
             "shape_cm",
