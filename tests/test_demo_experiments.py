@@ -609,8 +609,9 @@ def test_seeds_are_pooled_over_their_trials_and_a_one_seed_cell_keeps_its_paired
     from traj2action.eval.metrics import t_interval, wilson_interval
     from traj2action.experiments.runner import cell_table, compared_cells
 
-    def row(run, label, variant, seed, per_trial, preset="sim-state", human=()):
+    def row(run, label, variant, seed, per_trial, preset="sim-state", human=(), vision=None):
         spec = {"name": run, "preset": preset, "variant": variant, "robot": [{"episodes": 5}], "seed": seed}
+        spec["vision"] = vision
         spec["human"] = list(human)
         spec["tags"] = [["seed", seed]]  # a seed tag (the fidelity suite's) does not split a cell
         score = sum(per_trial) / len(per_trial)
@@ -633,8 +634,12 @@ def test_seeds_are_pooled_over_their_trials_and_a_one_seed_cell_keeps_its_paired
         # a trajectory expert on naive's human data is also paired with naive; on other human data it is not
         row("th", "th", "traj2action", 0, [True, True, False, True], human=[{"episodes": 9}]),
         row("th_other", "th_other", "traj2action", 0, [True] * 4, human=[{"episodes": 3}]),
+        # from a pretrained vision tower: paired with the baseline from that tower, never with b
+        row("b_pv", "baseline_pi0", "baseline", 0, [False] * 4, vision={"steps": 3000}),
+        row("t_pv", "traj", "traj2action", 0, [True, True, False, False], vision={"steps": 3000}),
     ]
-    b, t, img, naive, th, th_other = compared_cells(rows)
+    b, t, img, naive, th, th_other, t_pv = compared_cells(rows)
+    assert t_pv["vs_baseline"]["diff"] == 0.5 and t_pv["runs"] == ["t_pv"]
     assert th["vs_naive"]["diff"] == 0.25 and th["vs_naive"]["per_seed"] == [0.25]
     assert th_other["vs_naive"] is None and t["vs_naive"] is None and naive["vs_naive"] is None
     assert b["score"] == 0.5 and b["trials"] == 8 and b["seed_scores"] == [0.75, 0.25]

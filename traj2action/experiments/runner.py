@@ -149,8 +149,8 @@ def paired_difference(rows: list[dict[str, Any]], baseline: list[dict[str, Any]]
 def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Every cell of the rows (``seedless``: one run but for its training seed), in the rows' order: the
     score over all its seeds' trials with its 95% interval, each seed's score, the seed spread (max - min),
-    and the paired difference to the baseline trained on the same robot data, task and preset
-    (``vs_baseline``) and, for a trajectory expert with human data, to naive co-training on the same robot
+    and the paired difference to the baseline trained on the same robot data, task and preset, from the same
+    vision tower (``vs_baseline``) and, for a trajectory expert with human data, to naive co-training on the same robot
     and human data (``vs_naive``). A cell of one seed, or of rows without per-trial outcomes, keeps its
     row's score."""
     from traj2action.eval.metrics import NUM_WAYPOINTS, summarise
@@ -161,7 +161,8 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
     def robot_cell(rs: list[dict[str, Any]]) -> str:
         spec = rs[0].get("spec") or {}
-        keep = ("preset", "robot", "eval_task", "eval_split", "eval_configs", "steps", "trials")
+        # ... and the tower it starts from: a run from a pretrained one pairs with the baseline from it
+        keep = ("preset", "robot", "eval_task", "eval_split", "eval_configs", "steps", "trials", "vision")
         return json.dumps([rs[0]["task"], *(spec.get(k) for k in keep)], default=str)
 
     def data_cell(rs: list[dict[str, Any]]) -> str:
