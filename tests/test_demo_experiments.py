@@ -139,7 +139,11 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
     assert not seeds & {
         d.seed for s in plan.values() for d in (*s.robot, *s.human)
     }  # never a training layout
-    assert len(plan) == 18 and len(suite_runs("plan", "cpu")) == 18 * len(SCALES["cpu"].seeds)
+    for name in ("pwb_img_baseline_pv", "pwb_img_traj_ahead_pv"):
+        frozen = plan[f"{name}f"]  # the same start, its tower frozen
+        assert frozen.overrides == (*plan[name].overrides, "model.freeze_vision=true")
+        assert frozen.vision == plan[name].vision and frozen.label == f"{plan[name].label}_frozen"
+    assert len(plan) == 20 and len(suite_runs("plan", "cpu")) == 20 * len(SCALES["cpu"].seeds)
 
 
 def test_the_pretrained_vision_rows_start_from_one_tower(tmp_path):

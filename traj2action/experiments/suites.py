@@ -512,7 +512,18 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
             (robot_only, ahead.overrides),
         )
     ]
-    return [*rows, robot_only, *longer, *augmented, *pretrained]
+    # ... and with that tower frozen, as pi0 freezes SigLIP: the setting chosen on validation (baseline 52
+    # against 38 fine-tuned, the plan ahead 34 against 32; docs/results.md, twenty-eighth session).
+    frozen = [
+        dataclasses.replace(
+            r,
+            name=f"{r.name}f",
+            label=f"{r.label}_frozen",
+            overrides=(*r.overrides, "model.freeze_vision=true"),
+        )
+        for r in pretrained[:2]
+    ]
+    return [*rows, robot_only, *longer, *augmented, *pretrained, *frozen]
 
 
 def _vision(scale: SuiteScale) -> VisionSpec:
