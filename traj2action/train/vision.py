@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import itertools
 import json
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -211,7 +212,7 @@ def pretrain_vision(
         s = _frames(model, roots, env_dim)
         errs, nulls = [], []
         with torch.no_grad(), autocast():
-            for batch in _iter_n(_batches(s, cfg.batch_size, seed), cfg.eval_batches):
+            for batch in itertools.islice(_batches(s, cfg.batch_size, seed), cfg.eval_batches):
                 truth = batch[C.ENVIRONMENT_STATE][:, cols].float()
                 pred = net(_images(model, batch)).float() * std + mean
                 errs.append(_body_errors(pred, truth))
@@ -241,11 +242,6 @@ def pretrain_vision(
     with atomic_write(out / CONFIG) as tmp:
         tmp.write_text(json.dumps(record, indent=2) + "\n")
     return record
-
-
-def _iter_n(it: Iterator, n: int) -> Iterator:
-    for _ in range(n):
-        yield next(it)
 
 
 def _body_errors(pred: Tensor, truth: Tensor) -> Tensor:  # (B, 3 * bodies) x2 -> (B, bodies), cm
