@@ -47,17 +47,24 @@ def save_pretrained(policy: Traj2ActionPolicy, directory: str | Path) -> Path:
     return out
 
 
+def read_versioned(path: Path, fmt: str, version: int, key: str, what: str, label: str) -> dict:
+    """The JSON object of ``path``: a ``fmt`` file of at most ``version`` that holds ``key``; anything else
+    is a CheckpointError naming the file (``what`` it should be, ``label`` for a malformed one)."""
+    if not path.is_file():
+        raise CheckpointError(f"{path} not found: not a {what}")
+    meta = read_json_object(path, label, CheckpointError)
+    if meta.get("format") != fmt or key not in meta:
+        raise CheckpointError(f"{path} is not a {fmt} config")
+    if meta.get("format_version", 0) > version:
+        raise CheckpointError(f"{path}: format_version {meta['format_version']} is newer than {version}")
+    return meta
+
+
 def read_config(directory: str | Path) -> ModelConfig:
     path = Path(directory) / CONFIG
-    if not path.is_file():
-        raise CheckpointError(f"{path} not found: not a traj2action checkpoint")
-    meta = read_json_object(path, "checkpoint config", CheckpointError)
-    if meta.get("format") != FORMAT or "model" not in meta:
-        raise CheckpointError(f"{path} is not a {FORMAT} config")
-    if meta.get("format_version", 0) > FORMAT_VERSION:
-        raise CheckpointError(
-            f"{path}: format_version {meta['format_version']} is newer than {FORMAT_VERSION}"
-        )
+    meta = read_versioned(
+        path, FORMAT, FORMAT_VERSION, "model", "traj2action checkpoint", "checkpoint config"
+    )
     try:
         return from_dict(ModelConfig, meta["model"]).validate()
     except ConfigError as e:

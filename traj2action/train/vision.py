@@ -30,10 +30,10 @@ from tqdm import tqdm
 
 from traj2action import constants as C
 from traj2action.config import ConfigError, from_dict, frozen, to_dict
-from traj2action.files import atomic_write, read_json_object
+from traj2action.files import atomic_write
 from traj2action.model.config import ModelConfig, VisionConfig
 from traj2action.model.layers import SiglipVision
-from traj2action.model.pretrained import CheckpointError, load_state_strict
+from traj2action.model.pretrained import CheckpointError, load_state_strict, read_versioned
 
 FORMAT = "traj2action-vision"
 FORMAT_VERSION = 1
@@ -251,16 +251,14 @@ def _body_errors(pred: Tensor, truth: Tensor) -> Tensor:  # (B, 3 * bodies) x2 -
 def load_vision(directory: str | Path, expected: VisionConfig) -> dict[str, Tensor]:
     """The tower's state dict from a ``pretrain-vision`` folder, refused unless its config is ``expected``."""
     directory = Path(directory)
-    path = directory / CONFIG
-    if not path.is_file():
-        raise CheckpointError(f"{path} not found: not a pretrain-vision folder")
-    meta = read_json_object(path, "pretrained vision config", CheckpointError)
-    if meta.get("format") != FORMAT or "vision" not in meta:
-        raise CheckpointError(f"{path} is not a {FORMAT} config")
-    if meta.get("format_version", 0) > FORMAT_VERSION:
-        raise CheckpointError(
-            f"{path}: format_version {meta['format_version']} is newer than {FORMAT_VERSION}"
-        )
+    meta = read_versioned(
+        directory / CONFIG,
+        FORMAT,
+        FORMAT_VERSION,
+        "vision",
+        "pretrain-vision folder",
+        "pretrained vision config",
+    )
     theirs = from_dict(VisionConfig, meta["vision"])
     if theirs != expected:
         changed = [
