@@ -261,7 +261,7 @@ def ensure_evaluated(
     if report_path.is_file():
         report = json.loads(report_path.read_text())
         # Fields left to evaluate_checkpoint (None) match what it filled in.
-        filled = ("max_steps", "control_hz", "plan_positions")
+        filled = ("max_steps", "control_hz", "plan_positions", "plan_noise_scale")
         wanted = {k: v for k, v in dataclasses.asdict(cfg).items() if not (k in filled and v is None)}
         saved = report.get("config", {})
         if all(_same(saved.get(k), v) for k, v in wanted.items()):
