@@ -10,7 +10,7 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="the end-to-end simulation demo (about 30 minutes on 2 CPU cores)")
+    p = sub.add_parser("demo", help="the end-to-end simulation demo (12-35 minutes on 2 CPU cores)")
     p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     p.add_argument("--scale", default="default", help="default, or tiny (a one-minute smoke test)")
     p.add_argument("--seed", type=int, default=0)
