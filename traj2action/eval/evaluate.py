@@ -265,11 +265,10 @@ def evaluate_checkpoint(
     summary_in = ck.load_data_summary(path)
     check_trained_for(task, summary_in.get("tasks"), str(path))
     policy = load_policy(path)
+    # Inference-only fields, set where the evaluation chooses them: the weights do not depend on them.
     inference = {"plan_positions": cfg.plan_positions, "trajectory_noise_scale": cfg.plan_noise_scale}
-    if any(
-        v is not None for v in inference.values()
-    ):  # inference-only fields: the weights do not depend on them
-        chosen = {k: v for k, v in inference.items() if v is not None}
+    chosen = {k: v for k, v in inference.items() if v is not None}
+    if chosen:
         policy.cfg = dataclasses.replace(policy.cfg, **chosen).validate()
     mcfg = policy.cfg
     # the report says what was executed

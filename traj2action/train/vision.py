@@ -16,7 +16,6 @@ Output folder: ``vision.safetensors`` (the tower's state dict, keys as in ``Sigl
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import itertools
 import json
 from collections.abc import Iterator, Sequence
@@ -29,7 +28,7 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from traj2action import constants as C
-from traj2action.config import ConfigError, from_dict, frozen, to_dict
+from traj2action.config import ConfigError, diff, from_dict, frozen, to_dict
 from traj2action.files import atomic_write
 from traj2action.model.config import ModelConfig, VisionConfig
 from traj2action.model.layers import SiglipVision
@@ -103,8 +102,9 @@ def _environment_dim(roots: Sequence[str | Path]) -> int:
     return dims.pop()
 
 
-def _frames(model: ModelConfig, roots: Sequence[str | Path], env_dim: int):
-    """Every frame of ``roots`` with its images and environment state, through the training loader."""
+def _frames(model: ModelConfig, roots: Sequence[str | Path]):
+    """Every frame of ``roots`` with its images and environment state, through the training loader (the
+    state's size was checked on every root by ``_environment_dim``)."""
     from traj2action.data.loader import LoaderConfig, TrajectoryDataset
 
     cfg = LoaderConfig(
@@ -114,10 +114,7 @@ def _frames(model: ModelConfig, roots: Sequence[str | Path], env_dim: int):
         images=True,
         use_environment_state=True,
     )
-    samples = TrajectoryDataset(roots, cfg)
-    if samples.env_dim != env_dim:
-        raise ConfigError(f"{roots}: environment state of {samples.env_dim} numbers, expected {env_dim}")
-    return samples
+    return TrajectoryDataset(roots, cfg)
 
 
 def _batches(samples, batch_size: int, seed: int) -> Iterator[dict]:
@@ -174,7 +171,7 @@ def pretrain_vision(
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
-    samples = _frames(model, data, env_dim)
+    samples = _frames(model, data)
     positions = np.concatenate([ds.column(C.ENVIRONMENT_STATE) for ds in samples.datasets])[:, cols]
     mean = torch.as_tensor(positions.mean(0), dtype=torch.float32)
     std = torch.as_tensor(np.maximum(positions.std(0), 1e-3), dtype=torch.float32)
@@ -207,9 +204,8 @@ def pretrain_vision(
             curve.append({"step": step, "loss": round(loss.item(), 5)})
     net.eval()
 
-    def error(roots: Sequence[str | Path], seed: int) -> dict:
-        """Mean Euclidean position error (cm) per body over drawn frames, and the mean's own error."""
-        s = _frames(model, roots, env_dim)
+    def error(s, seed: int) -> dict:
+        """Mean Euclidean position error (cm) per body over frames drawn from ``s``, and the mean's own."""
         errs, nulls = [], []
         with torch.no_grad(), autocast():
             for batch in itertools.islice(_batches(s, cfg.batch_size, seed), cfg.eval_batches):
@@ -231,8 +227,8 @@ def pretrain_vision(
         "pretrain": to_dict(cfg),
         "bf16": bf16,
         "data": [str(Path(r).resolve()) for r in data],
-        "train": error(data, cfg.seed + 1),
-        "held_out": {str(Path(r).resolve()): error([r], cfg.seed + 2) for r in held_out},
+        "train": error(samples, cfg.seed + 1),  # the training frames, opened once
+        "held_out": {str(Path(r).resolve()): error(_frames(model, [r]), cfg.seed + 2) for r in held_out},
         "curve": curve,
     }
     out.mkdir(parents=True, exist_ok=True)
@@ -259,14 +255,9 @@ def load_vision(directory: str | Path, expected: VisionConfig) -> dict[str, Tens
         "pretrain-vision folder",
         "pretrained vision config",
     )
-    theirs = from_dict(VisionConfig, meta["vision"])
-    if theirs != expected:
-        changed = [
-            f.name
-            for f in dataclasses.fields(VisionConfig)
-            if getattr(theirs, f.name) != getattr(expected, f.name)
-        ]
-        raise CheckpointError(f"{directory} holds another vision tower: {', '.join(changed)} differ")
+    changed = diff(from_dict(VisionConfig, meta["vision"]), expected)
+    if changed:
+        raise CheckpointError(f"{directory} holds another vision tower: {'; '.join(changed)}")
     try:
         return load_file(str(directory / WEIGHTS))
     except Exception as e:  # safetensors raises its own error types for truncated or corrupt files
