@@ -143,7 +143,14 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
         frozen = plan[f"{name}f"]  # the same start, its tower frozen
         assert frozen.overrides == (*plan[name].overrides, "model.freeze_vision=true")
         assert frozen.vision == plan[name].vision and frozen.label == f"{plan[name].label}_frozen"
-    assert len(plan) == 20 and len(suite_runs("plan", "cpu")) == 20 * len(SCALES["cpu"].seeds)
+    unseeded = {s.name: s for s in SUITES["plan"](SCALES["cpu"])}
+    assert {n for n, s in unseeded.items() if s.seeds} == {"pwb_img_baseline_pvf", "pwb_img_traj_ahead_pvf"}
+    assert (
+        unseeded["pwb_img_baseline_pvf"].seeds == SCALES["cpu"].pair_seeds
+    )  # the question's pair: more seeds
+    extra = len(SCALES["cpu"].pair_seeds) - len(SCALES["cpu"].seeds)
+    assert extra >= 2 and len(plan) == 20
+    assert len(suite_runs("plan", "cpu")) == 20 * len(SCALES["cpu"].seeds) + 2 * extra
 
 
 def test_the_pretrained_vision_rows_start_from_one_tower(tmp_path):
@@ -224,7 +231,7 @@ def test_seeded_suites_train_every_run_once_per_seed():
     seeds = SCALES["cpu"].seeds
     assert len(seeds) >= 3  # issue 15: every cell from at least 3 seeds
     for name in SEEDED_SUITES:
-        runs = suite_runs(name, "cpu")
+        runs = [s for s in suite_runs(name, "cpu") if s.seed in seeds]  # runs of more seeds: below
         first = [s for s in runs if s.seed == seeds[0]]
         assert len(runs) == len(seeds) * len(first) and len({s.name for s in runs}) == len(runs)
         for seed in seeds[1:]:  # the same command but the seed, under the seeded name
@@ -235,6 +242,15 @@ def test_seeded_suites_train_every_run_once_per_seed():
             ] == first
     one = suite_runs("main", "tiny")
     assert over_seeds(one, (0,)) == one and all(s.seed == 0 for s in one)
+    more = dataclasses.replace(one[1], seeds=(0, 3))  # a run of its own seeds, beside the scale's
+    runs = over_seeds([one[0], more], (0, 1))
+    assert [(s.name, s.seed) for s in runs] == [
+        (one[0].name, 0),
+        (one[1].name, 0),
+        (f"{one[0].name}_s1", 1),
+        (f"{one[1].name}_s3", 3),
+    ]
+    assert all(s.seeds == () for s in runs)  # a seeded run's spec does not depend on the seeds trained
 
 
 def test_a_sections_scale_line_names_what_each_task_trains_on():

@@ -133,6 +133,9 @@ class RunSpec:
     shared_with: str = ""
     # A pretrained vision tower the run starts from (``init_vision``); None: from scratch.
     vision: VisionSpec | None = None
+    # The training seeds of a run a suite's conclusion rests on, where the scale's are too few to settle it
+    # (``suites.over_seeds``); (): the scale's seeds.
+    seeds: tuple[int, ...] = ()
 
 
 def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Path:

@@ -41,6 +41,9 @@ class SuiteScale(Scale):
     # Training seeds of the suites in SEEDED_SUITES: every run is trained once per seed on the same data
     # (seed 0 keeps the run's name, seed k adds "_sk"), and the tables pool each row over its seeds.
     seeds: tuple[int, ...] = (0,)
+    # The seeds of the plan suite's frozen-tower pair, the first image rows where the plan ahead scored
+    # above its baseline: over three seeds +18.0 on evaluation but +3.3 on validation, so more seeds decide.
+    pair_seeds: tuple[int, ...] = (0,)
     # How the simulated human reaches for an object (traj2action.sim.experts.HUMAN_REACHES): "hover" as a
     # gripper must, or "direct", in one arc as people do (docs/simulation.md).
     human_reach: str = "hover"
@@ -80,6 +83,7 @@ SCALES = {
         # over three seeds: robot-only 36%, co-trained 88-93%), so the curves no longer run on PWB.
         curve_task="ptt",
         seeds=(0, 1, 2),  # issue 15: every cell of main, zero-shot and the curves from at least 3 seeds
+        pair_seeds=(0, 1, 2, 3, 4),
     ),
     # Smoke test of the suite definitions.
     "tiny": SuiteScale(
@@ -520,6 +524,7 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
             name=f"{r.name}f",
             label=f"{r.label}_frozen",
             overrides=(*r.overrides, "model.freeze_vision=true"),
+            seeds=scale.pair_seeds,
         )
         for r in pretrained[:2]
     ]
@@ -629,12 +634,17 @@ SEEDED_SUITES = ("main", "scaling", "substitution", "zero-shot", "plan")
 
 
 def over_seeds(runs: list[RunSpec], seeds: tuple[int, ...]) -> list[RunSpec]:
-    """Every run once per training seed, seed by seed (a suite's first seed completes before the next
-    starts). Seed 0 keeps the run's name; a run shared with another suite gets the same seeded name there."""
+    """Every run once per training seed (``seeds``, or the run's own ``RunSpec.seeds``), seed by seed (a
+    suite's first seed completes before the next starts). Seed 0 keeps the run's name; a run shared with
+    another suite gets the same seeded name there. The seeded runs carry no ``seeds`` of their own, so a
+    run's spec is the same whichever seeds its suite trains."""
     return [
-        r if seed == 0 else dataclasses.replace(r, name=f"{r.name}_s{seed}", seed=seed)
-        for seed in seeds
+        dataclasses.replace(r, seeds=())
+        if seed == 0
+        else dataclasses.replace(r, name=f"{r.name}_s{seed}", seed=seed, seeds=())
+        for seed in sorted({*seeds, *(s for r in runs for s in r.seeds)})
         for r in runs
+        if seed in (r.seeds or seeds)
     ]
 
 
