@@ -139,18 +139,22 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
     assert not seeds & {
         d.seed for s in plan.values() for d in (*s.robot, *s.human)
     }  # never a training layout
-    for name in ("pwb_img_baseline_pv", "pwb_img_traj_ahead_pv"):
+    for name in ("pwb_img_baseline_pv", "pwb_img_traj_ahead_pv", "pwb_img_traj_ahead_robot_pv"):
         frozen = plan[f"{name}f"]  # the same start, its tower frozen
         assert frozen.overrides == (*plan[name].overrides, "model.freeze_vision=true")
         assert frozen.vision == plan[name].vision and frozen.label == f"{plan[name].label}_frozen"
+    naive = plan["pwb_img_naive_pvf"]  # main's naive co-training from the same frozen tower
+    assert naive.overrides == (*plan["pwb_img_naive"].overrides, "model.freeze_vision=true")
+    assert naive.vision == plan["pwb_img_baseline_pv"].vision and not naive.shared_with
+    assert (naive.variant, naive.human) == (plan["pwb_img_naive"].variant, plan["pwb_img_naive"].human)
     unseeded = {s.name: s for s in SUITES["plan"](SCALES["cpu"])}
     assert {n for n, s in unseeded.items() if s.seeds} == {"pwb_img_baseline_pvf", "pwb_img_traj_ahead_pvf"}
     assert (
         unseeded["pwb_img_baseline_pvf"].seeds == SCALES["cpu"].pair_seeds
     )  # the question's pair: more seeds
     extra = len(SCALES["cpu"].pair_seeds) - len(SCALES["cpu"].seeds)
-    assert extra >= 2 and len(plan) == 20
-    assert len(suite_runs("plan", "cpu")) == 20 * len(SCALES["cpu"].seeds) + 2 * extra
+    assert extra >= 2 and len(plan) == 22
+    assert len(suite_runs("plan", "cpu")) == 22 * len(SCALES["cpu"].seeds) + 2 * extra
 
 
 def test_the_pretrained_vision_rows_start_from_one_tower(tmp_path):

@@ -517,16 +517,27 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
         )
     ]
     # ... and with that tower frozen, as pi0 freezes SigLIP: the setting chosen on validation (baseline 52
-    # against 38 fine-tuned, the plan ahead 34 against 32; docs/results.md, twenty-eighth session).
+    # against 38 fine-tuned, the plan ahead 34 against 32; docs/results.md, twenty-eighth session). The pair
+    # over more seeds; beside it, from the same frozen tower, the plan ahead without human demos (what human
+    # data add) and naive co-training (the paper's other comparison).
+    naive = image["pwb_img_naive"]
+    naive_pv = dataclasses.replace(
+        naive, name=f"{naive.name}_pv", label=f"{naive.label}_pretrained_vision", vision=tower
+    )
     frozen = [
         dataclasses.replace(
             r,
             name=f"{r.name}f",
             label=f"{r.label}_frozen",
             overrides=(*r.overrides, "model.freeze_vision=true"),
-            seeds=scale.pair_seeds,
+            seeds=seeds,
         )
-        for r in pretrained[:2]
+        for r, seeds in (
+            (pretrained[0], scale.pair_seeds),
+            (pretrained[1], scale.pair_seeds),
+            (pretrained[2], ()),
+            (naive_pv, ()),
+        )
     ]
     return [*rows, robot_only, *longer, *augmented, *pretrained, *frozen]
 
