@@ -631,11 +631,14 @@ def test_fidelity_suite_is_seeds_of_the_same_data_and_leave_one_out_ablations():
 
 def test_seeds_are_pooled_over_their_trials_and_a_one_seed_cell_keeps_its_paired_difference():
     from traj2action.eval.metrics import t_interval, wilson_interval
-    from traj2action.experiments.runner import cell_table, compared_cells
+    from traj2action.experiments.runner import cell_table, cells, compared_cells
 
-    def row(run, label, variant, seed, per_trial, preset="sim-state", human=(), vision=None):
+    FROZEN, LEAD, AUG = "model.freeze_vision=true", "model.trajectory_time_lead=0.5", "augment.enabled=true"
+
+    def row(run, label, variant, seed, per_trial, preset="sim-state", human=(), vision=None, overrides=()):
         spec = {"name": run, "preset": preset, "variant": variant, "robot": [{"episodes": 5}], "seed": seed}
         spec["vision"] = vision
+        spec["overrides"] = ["torch_threads=1", *overrides]
         spec["human"] = list(human)
         spec["tags"] = [["seed", seed]]  # a seed tag (the fidelity suite's) does not split a cell
         score = sum(per_trial) / len(per_trial)
@@ -661,7 +664,29 @@ def test_seeds_are_pooled_over_their_trials_and_a_one_seed_cell_keeps_its_paired
         # from a pretrained vision tower: paired with the baseline from that tower, never with b
         row("b_pv", "baseline_pi0", "baseline", 0, [False] * 4, vision={"steps": 3000}),
         row("t_pv", "traj", "traj2action", 0, [True, True, False, False], vision={"steps": 3000}),
+        # ... and of two baselines from it, with the one trained most like it (its tower frozen too)
+        row("b_pvf", "b_frozen", "baseline", 0, [True] * 4, vision={"steps": 3000}, overrides=[FROZEN]),
+        row(
+            "t_pvf",
+            "t_frozen",
+            "traj2action",
+            0,
+            [True] * 4,
+            vision={"steps": 3000},
+            overrides=[FROZEN, LEAD],
+        ),
+        # on another thread count the baseline is still its baseline; equally close to two: paired with none
+        row("t_lead", "t_lead", "traj2action", 0, [True] * 4, overrides=["torch_threads=2", LEAD]),
+        row("b_aug", "b_aug", "baseline", 0, [False] * 4, overrides=[AUG]),
+        row("t_frz_aug", "t_frz_aug", "traj2action", 0, [True] * 4, overrides=[FROZEN, AUG]),
+        row("b_frz", "b_frz", "baseline", 0, [False] * 4, overrides=[FROZEN]),
     ]
+    by_run = {c["runs"][0]: c for c in cells(rows)}
+    assert by_run["t_pv"]["vs_baseline"]["diff"] == 0.5 and by_run["t_pvf"]["vs_baseline"]["diff"] == 0.0
+    assert (
+        by_run["t_lead"]["vs_baseline"]["per_seed"] == [0.25] and by_run["t_frz_aug"]["vs_baseline"] is None
+    )
+    rows = rows[:-6]
     b, t, img, naive, th, th_other, t_pv = compared_cells(rows)
     assert t_pv["vs_baseline"]["diff"] == 0.5 and t_pv["runs"] == ["t_pv"]
     assert th["vs_naive"]["diff"] == 0.25 and th["vs_naive"]["per_seed"] == [0.25]

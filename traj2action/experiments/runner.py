@@ -151,8 +151,8 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     score over all its seeds' trials with its 95% interval, each seed's score, the seed spread (max - min),
     and the paired difference to the baseline trained on the same robot data, task and preset, from the same
     vision tower (``vs_baseline``) and, for a trajectory expert with human data, to naive co-training on the same robot
-    and human data (``vs_naive``). A cell of one seed, or of rows without per-trial outcomes, keeps its
-    row's score."""
+    and human data (``vs_naive``); of several such, the one trained most like it (``_closest``). A cell of
+    one seed, or of rows without per-trial outcomes, keeps its row's score."""
     from traj2action.eval.metrics import NUM_WAYPOINTS, summarise
 
     groups: dict[str, list[dict[str, Any]]] = {}
@@ -168,8 +168,13 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     def data_cell(rs: list[dict[str, Any]]) -> str:
         return robot_cell(rs) + json.dumps((rs[0].get("spec") or {}).get("human"), default=str)
 
-    baselines = {robot_cell(rs): rs for rs in groups.values() if rs[0]["variant"] == "baseline"}
-    naives = {data_cell(rs): rs for rs in groups.values() if rs[0]["variant"] == "naive_cotrain"}
+    baselines: dict[str, list[list[dict[str, Any]]]] = {}
+    naives: dict[str, list[list[dict[str, Any]]]] = {}
+    for rs in groups.values():
+        if rs[0]["variant"] == "baseline":
+            baselines.setdefault(robot_cell(rs), []).append(rs)
+        elif rs[0]["variant"] == "naive_cotrain":
+            naives.setdefault(data_cell(rs), []).append(rs)
     out = []
     for rs in groups.values():
         scores = [r["score"] for r in rs]
@@ -184,11 +189,11 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             )
             score, ci, trials = s["score"], s["score_ci95"], s["trials"]
 
-        paired = _against(rs, baselines.get(robot_cell(rs)))
+        paired = _against(rs, _closest(rs, baselines.get(robot_cell(rs), [])))
         # The paper's other comparison: a trajectory expert with human data against naive co-training on
         # the same robot and human demos.
         with_human = rs[0]["variant"] == "traj2action" and rs[0].get("human_demos")
-        vs_naive = _against(rs, naives.get(data_cell(rs))) if with_human else None
+        vs_naive = _against(rs, _closest(rs, naives.get(data_cell(rs), []))) if with_human else None
         out.append(
             {
                 "label": rs[0]["label"],
@@ -210,6 +215,31 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             }
         )
     return out
+
+
+# Overrides that set how a run is executed, not what it learns: a baseline on another thread count or
+# checkpoint interval is still the run's baseline.
+RUN_ONLY_FIELDS = ("torch_threads", "save_every", "compile")
+
+
+def _setting(rows: list[dict[str, Any]]) -> set[str]:
+    """A cell's overrides that change what it learns (its spec's, less ``RUN_ONLY_FIELDS``)."""
+    overrides = (rows[0].get("spec") or {}).get("overrides") or ()
+    return {o for o in overrides if o.split("=", 1)[0] not in RUN_ONLY_FIELDS}
+
+
+def _closest(
+    rows: list[dict[str, Any]], candidates: list[list[dict[str, Any]]]
+) -> list[dict[str, Any]] | None:
+    """Of the cells ``rows`` may be compared with, the one whose overrides differ from its own in fewest
+    (a run from a frozen tower pairs with the frozen baseline, an augmented one with the augmented); None
+    when two are equally close, since either pairing would be a guess."""
+    if len(candidates) < 2:
+        return candidates[0] if candidates else None
+    own = _setting(rows)
+    ranked = sorted((len(own ^ _setting(c)), i) for i, c in enumerate(candidates))
+    (best, i), (second, _) = ranked[:2]
+    return candidates[i] if best < second else None
 
 
 def _against(rows: list[dict[str, Any]], other: list[dict[str, Any]] | None) -> dict[str, Any] | None:
