@@ -264,6 +264,8 @@ def test_a_sections_scale_line_names_what_each_task_trains_on():
     assert line.startswith("PTT `sim-state` 40 robot + 0/120 human demos, 1,500 steps;")
     blue = len(blue_tray_configs())  # the runs score on the blue-tray configurations only
     assert "PWB" not in line and line.endswith(f"; {blue} trials per run; training seeds 0, 1, 2")
+    pair = "(0, 1, 2, 3, 4 for `pwb_img_baseline_pvf`, `pwb_img_traj_ahead_pvf`)"  # runs of their own seeds
+    assert scale_summary(suite_runs("plan", "cpu")).endswith(f"training seeds 0, 1, 2 {pair}")
     main = scale_summary(suite_runs("main", "cpu"))
     assert "PWB `sim-state` 5 robot + 0/120 human demos, 1,500 steps" in main
     assert "PWB `sim` 30 robot + 0/120 human demos" in main

@@ -391,8 +391,25 @@ def scale_summary(specs: list[RunSpec]) -> str:
         for (task, preset), g in groups.items()
     ]
     trials = values({s.trials if s.eval_configs is None else len(s.eval_configs) for s in specs})
-    seeds = ", ".join(str(x) for x in sorted({s.seed for s in specs}))
-    return f"{'; '.join(parts)}; {trials} trials per run; training seeds {seeds}"
+    return f"{'; '.join(parts)}; {trials} trials per run; training seeds {_seeds_summary(specs)}"
+
+
+def _seeds_summary(specs: list[RunSpec]) -> str:
+    """The seeds most runs train on, and those of the runs trained on others (``RunSpec.seeds``)."""
+    per_run: dict[str, set[int]] = {}
+    for s in specs:  # seed k of a run is named "{name}_s{k}" (suites.over_seeds)
+        per_run.setdefault(s.name.removesuffix(f"_s{s.seed}") if s.seed else s.name, set()).add(s.seed)
+    listed = {n: tuple(sorted(x)) for n, x in per_run.items()}
+    common = max(set(listed.values()), key=list(listed.values()).count)
+
+    def text(seeds: tuple[int, ...]) -> str:
+        return ", ".join(str(x) for x in seeds)
+
+    others: dict[tuple[int, ...], list[str]] = {}
+    for n, seeds in listed.items():
+        if seeds != common:
+            others.setdefault(seeds, []).append(f"`{n}`")
+    return text(common) + "".join(f" ({text(x)} for {', '.join(ns)})" for x, ns in others.items())
 
 
 def _record_rows(path: Path) -> list[dict[str, Any]]:
