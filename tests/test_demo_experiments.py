@@ -170,6 +170,20 @@ def test_the_pretrained_vision_rows_start_from_one_tower(tmp_path):
     for run in only:
         train_cfg = json.loads((tmp_path / "plan" / "runs" / run / "train_config.json").read_text())
         assert train_cfg["init_vision"] == str(tower)
+    # plan-val: the same checkpoints, not trained again, each scored on the validation configurations
+    runs = tmp_path / "plan" / "runs"
+    trained = {run: (runs / run / "run.json").read_text() for run in only}
+    val = run_suite(
+        "plan-val", tmp_path, "tiny", only=only, results_md=tmp_path / "results.md", progress=False
+    )
+    assert {run: (runs / run / "run.json").read_text() for run in only} == trained
+    assert [(r["run"], r["split"]) for r in val["rows"]] == [(run, "val") for run in only]
+    assert all((runs / run / "eval_pwb_val" / "report.json").is_file() for run in only)
+    assert "<!-- experiment:plan-val -->" in (tmp_path / "results.md").read_text()
+    plan = {s.name: s for s in suite_runs("plan", "cpu")}
+    for s in suite_runs("plan-val", "cpu"):  # every run of plan, trained where plan trains it
+        assert s == dataclasses.replace(plan[s.name], eval_split="val", shared_with=s.shared_with)
+        assert s.shared_with == (plan[s.name].shared_with or "plan")
 
 
 def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoints(tmp_path):

@@ -1,7 +1,8 @@
 """``traj2action experiment NAME``: run one of the paper's experiment suites in simulation.
 
 Suites: select (choose the scale on validation configurations), main, scaling, substitution, fps,
-zero-shot, fidelity, plan (does the plan reach the actions: PWB from images). Finished runs are skipped
+zero-shot, fidelity, plan (does the plan reach the actions: PWB from images), plan-val (plan's runs on the
+validation configurations). Finished runs are skipped
 and unfinished ones resumed, so a suite can be completed over several sittings; ``--only`` runs a
 subset, ``--list`` shows the runs with their recorded scores, ``--missing`` names those not yet recorded.
 The docs section is made from the rows recorded in ``docs/results/NAME.json`` and this call's: a part run
@@ -21,7 +22,9 @@ from .common import add_engine_arguments, engine_config
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("experiment", help="run a paper experiment suite (resumable)", description=__doc__)
-    p.add_argument("name", help="select, main, scaling, substitution, fps, zero-shot, fidelity or plan")
+    p.add_argument(
+        "name", help="select, main, scaling, substitution, fps, zero-shot, fidelity, plan or plan-val"
+    )
     p.add_argument("--scale", default="cpu", help="cpu (default) or tiny (smoke test)")
     p.add_argument("--out", type=Path, default=Path("outputs/experiments"))
     p.add_argument(

@@ -627,6 +627,16 @@ def suite_select(scale: SuiteScale) -> list[RunSpec]:
     return [*runs, dataclasses.replace(_image_runs(scale)[0], eval_split="val", shared_with="main")]
 
 
+def suite_plan_val(scale: SuiteScale) -> list[RunSpec]:
+    """The plan suite's runs scored on the validation configurations, where its settings are chosen and
+    an evaluation-split effect is confirmed or not: the same checkpoints (trained once, in the plan suite's
+    folder or main's), a second evaluation each."""
+    return [
+        dataclasses.replace(r, eval_split="val", shared_with=r.shared_with or "plan")
+        for r in suite_plan(scale)
+    ]
+
+
 SUITES: dict[str, Callable[[SuiteScale], list[RunSpec]]] = {
     "select": suite_select,
     "fidelity": suite_fidelity,
@@ -636,12 +646,13 @@ SUITES: dict[str, Callable[[SuiteScale], list[RunSpec]]] = {
     "fps": suite_fps,
     "zero-shot": suite_zero_shot,
     "plan": suite_plan,
+    "plan-val": suite_plan_val,
 }
 
 
 # Suites trained once per ``SuiteScale.seeds``; ``select`` chooses the scale from one seed and ``fidelity``
 # names its own seeds.
-SEEDED_SUITES = ("main", "scaling", "substitution", "zero-shot", "plan")
+SEEDED_SUITES = ("main", "scaling", "substitution", "zero-shot", "plan", "plan-val")
 
 
 def over_seeds(runs: list[RunSpec], seeds: tuple[int, ...]) -> list[RunSpec]:
