@@ -68,7 +68,11 @@ def test_suite_definitions():
         } == {120}
         assert "schedule.decay_steps=4000" in runs[f"{task}_baseline"].overrides
         assert runs[f"{task}_traj_human"].human[0].episodes == 360  # human demos stay the larger, cheap part
-    assert all(s.eval_split == "eval" for name in SUITES if name != "select" for s in suite_runs(name, "cpu"))
+    validation = ("select", "plan-val")  # the suites scored on the validation configurations
+    assert all(
+        s.eval_split == "eval" for name in SUITES if name not in validation for s in suite_runs(name, "cpu")
+    )
+    assert all(s.eval_split == "val" for name in validation for s in suite_runs(name, "cpu"))
     for name in SUITES:
         names = [s.name for s in suite_runs(name, "tiny")]
         assert len(names) == len(set(names))
@@ -289,7 +293,8 @@ def test_shared_runs_are_mains_runs_with_the_same_command(tmp_path):
     from traj2action.experiments.pipeline import train_command
 
     main = {s.name: s for s in suite_runs("main", "cpu")}
-    shared = [s for name in SUITES for s in suite_runs(name, "cpu") if s.shared_with]
+    # plan-val shares every run of plan (test_the_pretrained_vision_rows_start_from_one_tower)
+    shared = [s for name in SUITES if name != "plan-val" for s in suite_runs(name, "cpu") if s.shared_with]
     task = SCALES["cpu"].curve_task
     selected = {f"{t}_baseline" for t in ("pwb", "ptt", "srp", "spc", "pwb_img")}  # select's, at main's scale
     seeded = ("", "_s1", "_s2")  # the curves' ends are main's runs, seed by seed
