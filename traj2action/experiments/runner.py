@@ -217,15 +217,14 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-# Overrides that set how a run is executed, not what it learns: a baseline on another thread count or
-# checkpoint interval is still the run's baseline.
-RUN_ONLY_FIELDS = ("torch_threads", "save_every", "compile")
-
-
 def _setting(rows: list[dict[str, Any]]) -> set[str]:
-    """A cell's overrides that change what it learns (its spec's, less ``RUN_ONLY_FIELDS``)."""
+    """A cell's overrides that change what it learns: less those a resume may change too
+    (``RESUMABLE_FIELDS``: a baseline on another thread count or checkpoint interval is still its baseline)."""
+    # imported here: traj2action.train.config loads torch, which the runner's start-up does without
+    from traj2action.train.config import RESUMABLE_FIELDS
+
     overrides = (rows[0].get("spec") or {}).get("overrides") or ()
-    return {o for o in overrides if o.split("=", 1)[0] not in RUN_ONLY_FIELDS}
+    return {o for o in overrides if o.split("=", 1)[0] not in RESUMABLE_FIELDS}
 
 
 def _closest(
