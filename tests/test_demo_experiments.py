@@ -153,9 +153,8 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
     assert (naive.variant, naive.human) == (plan["pwb_img_naive"].variant, plan["pwb_img_naive"].human)
     unseeded = {s.name: s for s in SUITES["plan"](SCALES["cpu"])}
     assert {n for n, s in unseeded.items() if s.seeds} == {"pwb_img_baseline_pvf", "pwb_img_traj_ahead_pvf"}
-    assert (
-        unseeded["pwb_img_baseline_pvf"].seeds == SCALES["cpu"].pair_seeds
-    )  # the question's pair: more seeds
+    # the question's pair: more seeds
+    assert unseeded["pwb_img_baseline_pvf"].seeds == SCALES["cpu"].pair_seeds
     extra = len(SCALES["cpu"].pair_seeds) - len(SCALES["cpu"].seeds)
     assert extra >= 2 and len(plan) == 22
     assert len(suite_runs("plan", "cpu")) == 22 * len(SCALES["cpu"].seeds) + 2 * extra

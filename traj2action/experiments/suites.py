@@ -42,7 +42,8 @@ class SuiteScale(Scale):
     # (seed 0 keeps the run's name, seed k adds "_sk"), and the tables pool each row over its seeds.
     seeds: tuple[int, ...] = (0,)
     # The seeds of the plan suite's frozen-tower pair, the first image rows where the plan ahead scored
-    # above its baseline: over three seeds +18.0 on evaluation but +3.3 on validation, so more seeds decide.
+    # above its baseline: over three seeds +18.0 on evaluation but +3.3 on validation, so more seeds decide
+    # (five: +10.8 and +3.6; docs/results.md, twenty-ninth session).
     pair_seeds: tuple[int, ...] = (0,)
     # How the simulated human reaches for an object (traj2action.sim.experts.HUMAN_REACHES): "hover" as a
     # gripper must, or "direct", in one arc as people do (docs/simulation.md).
