@@ -259,8 +259,13 @@ def test_seeded_suites_train_every_run_once_per_seed():
             again = [s for s in runs if s.seed == seed]
             assert [s.name for s in again] == [f"{s.name}_s{seed}" for s in first]
             assert [
-                dataclasses.replace(s, name=f.name, seed=0) for s, f in zip(again, first, strict=True)
+                dataclasses.replace(s, name=f.name, seed=0, trained_as=f.trained_as)
+                for s, f in zip(again, first, strict=True)
             ] == first
+            # a row scoring another run's checkpoint scores that run's own seed
+            assert all(
+                s.trained_as in ("", f"{f.trained_as}_s{seed}") for s, f in zip(again, first, strict=True)
+            )
     one = suite_runs("main", "tiny")
     assert over_seeds(one, (0,)) == one and all(s.seed == 0 for s in one)
     more = dataclasses.replace(one[1], seeds=(0, 3))  # a run of its own seeds, beside the scale's
@@ -272,6 +277,53 @@ def test_seeded_suites_train_every_run_once_per_seed():
         (f"{one[1].name}_s3", 3),
     ]
     assert all(s.seeds == () for s in runs)  # a seeded run's spec does not depend on the seeds trained
+
+
+def test_a_row_under_inference_settings_scores_a_run_of_its_suite_trained_as_itself():
+    """``RunSpec.trained_as``: the named run is in the same suite, trained the same (same seed too), and
+    the row differs from it only in its name, label and inference-only settings."""
+    from traj2action.eval.evaluate import EvalConfig
+
+    fields = {f.name for f in dataclasses.fields(EvalConfig)}
+    scoring = 0
+    for name in SUITES:
+        runs = {s.name: s for s in suite_runs(name, "cpu")}
+        for s in runs.values():
+            if not s.trained_as:
+                assert not s.eval_settings  # a setting is scored on a checkpoint that another row trains
+                continue
+            scoring += 1
+            trained = runs[s.trained_as]
+            assert s.eval_settings and {k for k, _ in s.eval_settings} <= fields
+            again = dataclasses.replace(
+                s, name=trained.name, label=trained.label, eval_settings=(), trained_as=""
+            )
+            assert again == trained
+    zero_noise = [s for s in suite_runs("plan", "cpu") if s.name.startswith("pwb_img_traj_ahead_pvf_ns0")]
+    assert [s.seed for s in zero_noise] == list(SCALES["cpu"].pair_seeds)  # every seed of the pair
+    assert {s.eval_settings for s in zero_noise} == {(("plan_noise_scale", 0.0),)}
+    assert scoring == 2 * len(zero_noise)  # plan's rows and plan-val's
+
+
+def test_a_row_under_inference_settings_reuses_the_checkpoint_and_keeps_its_own_evaluation(tmp_path):
+    from traj2action.experiments.runner import load_paper_reference, run_cell
+
+    out, paper = tmp_path / "out" / "zero-shot", load_paper_reference()
+    trained = next(s for s in suite_runs("zero-shot", "tiny") if s.name == "zs_traj_human")
+    zero = dataclasses.replace(
+        trained, name="zs_zero_noise", eval_settings=(("plan_noise_scale", 0.0),), trained_as=trained.name
+    )
+    first = run_cell("zero-shot", trained, out, paper)
+    stamps = _stamps(out / "runs" / trained.name)
+    row = run_cell("zero-shot", zero, out, paper)
+    assert not (out / "runs" / "zs_zero_noise").exists()  # nothing trained under the row's own name
+    run = out / "runs" / trained.name
+    assert _stamps(run).items() >= stamps.items()  # the checkpoint and its first evaluation untouched
+    report = json.loads((run / "eval_ptt_plan_noise_scale0" / "report.json").read_text())
+    assert report["config"]["plan_noise_scale"] == 0.0
+    assert row["run"] == "zs_zero_noise" and row["eval_settings"] == "plan_noise_scale=0.0"
+    assert row["command"] == first["command"] and "eval_settings" not in first
+    assert run_cell("zero-shot", zero, out, paper) == row  # finished: reused, not scored again
 
 
 def test_a_sections_scale_line_names_what_each_task_trains_on():
@@ -655,8 +707,10 @@ def test_seeds_are_pooled_over_their_trials_and_a_one_seed_cell_keeps_its_paired
 
     FROZEN, LEAD, AUG = "model.freeze_vision=true", "model.trajectory_time_lead=0.5", "augment.enabled=true"
 
-    def row(run, label, variant, seed, per_trial, preset="sim-state", human=(), vision=None, overrides=()):
-        spec = {"name": run, "preset": preset, "variant": variant, "robot": [{"episodes": 5}], "seed": seed}
+    def row(
+        run, label, variant, seed, per_trial, preset="sim-state", human=(), vision=None, overrides=(), **spec
+    ):
+        spec.update(name=run, preset=preset, variant=variant, robot=[{"episodes": 5}], seed=seed)
         spec["vision"] = vision
         spec["overrides"] = ["torch_threads=1", *overrides]
         spec["human"] = list(human)
@@ -706,6 +760,18 @@ def test_seeds_are_pooled_over_their_trials_and_a_one_seed_cell_keeps_its_paired
     assert (
         by_run["t_lead"]["vs_baseline"]["per_seed"] == [0.25] and by_run["t_frz_aug"]["vs_baseline"] is None
     )
+    # a row under an inference-only setting pairs with the baseline under the same where there is one,
+    # else with the plain one; its seeds' rows are one cell though each scores its own seed's checkpoint
+    NS0 = {"eval_settings": [["plan_noise_scale", 0.0]]}
+    ns0 = [
+        row(f"t_ns0{k}", "ns0", "traj2action", s, [True] * 4, trained_as=f"t{k}", **NS0)
+        for k, s in (("", 0), ("_s1", 1))
+    ]
+    (cell,) = [c for c in cells(rows[:4] + ns0) if c["label"] == "ns0"]
+    assert cell["runs"] == ["t_ns0", "t_ns0_s1"] and cell["vs_baseline"]["per_seed"] == [0.25, 0.75]
+    b_ns0 = row("b_ns0", "b_ns0", "baseline", 0, [False] * 4, **NS0)
+    (cell,) = [c for c in cells([*rows[:2], b_ns0, *ns0[:1]]) if c["label"] == "ns0"]
+    assert cell["vs_baseline"]["per_seed"] == [1.0]  # against b_ns0, not b
     rows = rows[:-6]
     b, t, img, naive, th, th_other, t_pv = compared_cells(rows)
     assert t_pv["vs_baseline"]["diff"] == 0.5 and t_pv["runs"] == ["t_pv"]

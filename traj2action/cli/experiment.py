@@ -68,6 +68,7 @@ def _run(args: argparse.Namespace) -> int:
             robot = sum(d.episodes for d in spec.robot)
             shared = f" (run of {spec.shared_with})" if spec.shared_with else ""
             shared += f" from {spec.vision.name}" if spec.vision else ""
+            shared += f" scoring {spec.trained_as} with {dict(spec.eval_settings)}" if spec.trained_as else ""
             row = recorded.get(spec.name)
             status = f"{100 * row['score']:5.1f}" if row else "    -"
             print(

@@ -11,6 +11,7 @@ about a minute.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import textwrap
@@ -178,7 +179,8 @@ def _train_and_evaluate(spec: RunSpec, out: Path, scale: DemoScale, progress: bo
     eval_fields = {"max_steps": scale.max_steps} if scale.max_steps else {}
     rows = [(result_row(run, spec, ensure_evaluated(run, spec, progress=progress, **eval_fields)), str(run))]
     if spec.variant == "traj2action":
-        report = ensure_evaluated(run, spec, progress=progress, plan_positions=True, **eval_fields)
+        executed = dataclasses.replace(spec, eval_settings=(("plan_positions", True),))
+        report = ensure_evaluated(run, executed, progress=progress, **eval_fields)
         rows.append(({**result_row(run, spec, report), "variant": PLAN_EXECUTED}, str(run)))
     return rows
 

@@ -136,6 +136,11 @@ class RunSpec:
     # The training seeds of a run a suite's conclusion rests on, where the scale's are too few to settle it
     # (``suites.over_seeds``); (): the scale's seeds.
     seeds: tuple[int, ...] = ()
+    # Inference-only settings (``EvalConfig`` fields, e.g. ``(("plan_noise_scale", 0.0),)``) this row scores
+    # the checkpoint of run ``trained_as`` under: a setting chosen after training is a row of its own,
+    # reproduced by its suite like any other, without training the same run twice.
+    eval_settings: tuple[tuple[str, object], ...] = ()
+    trained_as: str = ""  # the run (of the same runs folder) whose checkpoint this row scores; "": its own
 
 
 def ensure_dataset(data_root: Path, spec: DataSpec, progress: bool = True) -> Path:
@@ -201,8 +206,9 @@ def ensure_trained(runs_root: Path, data_root: Path, spec: RunSpec, progress: bo
             Path(data_root).parent / "vision", data_root, spec.vision, spec.preset, progress
         )
         spec = dataclasses.replace(spec, overrides=(*spec.overrides, f"init_vision={tower}"))
-    out = Path(runs_root) / spec.name
-    with locked(Path(runs_root) / LOCKS / spec.name):  # a run two suites share trains once
+    name = spec.trained_as or spec.name
+    out = Path(runs_root) / name
+    with locked(Path(runs_root) / LOCKS / name):  # a run two suites (or rows) share trains once
         return _train_unless_finished(spec, robot, human, out, progress)
 
 
@@ -256,10 +262,10 @@ def ensure_evaluated(
 
     if spec.eval_configs is not None:
         eval_fields = {**eval_fields, "configs": tuple(spec.eval_configs)}
-    cfg = EvalConfig(trials=spec.trials, split=spec.eval_split, **eval_fields)
+    settings = dict(spec.eval_settings)
+    cfg = EvalConfig(trials=spec.trials, split=spec.eval_split, **settings, **eval_fields)
     suffix = "" if spec.eval_split == "eval" else f"_{spec.eval_split}"
-    suffix += "_plan_positions" if eval_fields.get("plan_positions") else ""
-    out = Path(run_dir) / f"eval_{spec.eval_task}{suffix}"
+    out = Path(run_dir) / f"eval_{spec.eval_task}{suffix}{settings_suffix(settings)}"
     report_path = out / "report.json"
     if report_path.is_file():
         report = json.loads(report_path.read_text())
@@ -270,6 +276,15 @@ def ensure_evaluated(
         if all(_same(saved.get(k), v) for k, v in wanted.items()):
             return report
     return evaluate_checkpoint(run_dir, spec.eval_task, out, cfg, progress=progress)
+
+
+def settings_suffix(settings: dict[str, Any]) -> str:
+    """The evaluation folder's suffix for inference-only settings: ``_plan_positions`` for a flag set,
+    ``_plan_noise_scale0`` for a value (so each setting of one checkpoint has a folder of its own)."""
+    return "".join(
+        f"_{k}" if v is True else f"_{k}{v:g}" if isinstance(v, float) else f"_{k}{v}"
+        for k, v in settings.items()
+    )
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -289,6 +304,11 @@ def result_row(run_dir: Path, spec: RunSpec, report: dict[str, Any]) -> dict[str
         **dict(spec.tags),
         "task": spec.eval_task,
         "split": spec.eval_split,
+        **(
+            {"eval_settings": " ".join(f"{k}={v}" for k, v in spec.eval_settings)}
+            if spec.eval_settings
+            else {}
+        ),
         "robot_demos": data.get("robot_episodes"),
         "human_demos": data.get("human_episodes"),
         "steps": info.get("step"),

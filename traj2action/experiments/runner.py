@@ -73,6 +73,8 @@ def markdown_table(suite: str, rows: list[dict[str, Any]]) -> str:
     extra = [k for k in ("human_fps", "robot_fps", "collect_reset_min") if any(k in r for r in rows)]
     if any(r.get("split", "eval") != "eval" for r in rows):
         extra.append("split")  # scores on the validation configurations (scale selection)
+    if any(r.get("eval_settings") for r in rows):
+        extra.append("eval_settings")  # a checkpoint scored under inference-only settings
     head = [
         "run",
         "variant",
@@ -113,7 +115,8 @@ def seedless(row: dict[str, Any]) -> str:
     if not isinstance(spec, dict):
         return json.dumps([row["label"], row["task"]])
     tags = [t for t in spec.get("tags", ()) if not (isinstance(t, list | tuple) and t and t[0] == "seed")]
-    rest = {k: v for k, v in spec.items() if k not in ("name", "seed", "tags")}
+    # trained_as names the seed's own checkpoint; the training fields say what it is
+    rest = {k: v for k, v in spec.items() if k not in ("name", "seed", "tags", "trained_as")}
     return json.dumps({**rest, "tags": tags}, sort_keys=True, default=str)
 
 
@@ -218,13 +221,15 @@ def cells(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def _setting(rows: list[dict[str, Any]]) -> set[str]:
-    """A cell's overrides that change what it learns: less those a resume may change too
-    (``RESUMABLE_FIELDS``: a baseline on another thread count or checkpoint interval is still its baseline)."""
+    """A cell's overrides that change what it learns, less those a resume may change too
+    (``RESUMABLE_FIELDS``: a baseline on another thread count or checkpoint interval is still its baseline),
+    and its inference-only settings (a row under one pairs with the baseline under the same, if any)."""
     # imported here: traj2action.train.config loads torch, which the runner's start-up does without
     from traj2action.train.config import RESUMABLE_FIELDS
 
-    overrides = (rows[0].get("spec") or {}).get("overrides") or ()
-    return {o for o in overrides if o.split("=", 1)[0] not in RESUMABLE_FIELDS}
+    spec = rows[0].get("spec") or {}
+    learned = {o for o in spec.get("overrides") or () if o.split("=", 1)[0] not in RESUMABLE_FIELDS}
+    return learned | {f"eval:{k}={v}" for k, v in spec.get("eval_settings") or ()}
 
 
 def _closest(

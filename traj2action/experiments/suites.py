@@ -540,7 +540,17 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
             (naive_pv, ()),
         )
     ]
-    return [*rows, robot_only, *longer, *augmented, *pretrained, *frozen]
+    # The frozen plan ahead's own checkpoints, each plan sampled from zero noise (the inference-only
+    # model.trajectory_noise_scale=0): chosen on validation (+6.0 over the sampled plan, seeds 0-4), not
+    # confirmed on evaluation (-2.4; docs/results.md, twenty-ninth session), so not the default.
+    zero_noise = dataclasses.replace(
+        frozen[1],
+        name=f"{frozen[1].name}_ns0",
+        label=f"{frozen[1].label}_plan_from_zero_noise",
+        eval_settings=(("plan_noise_scale", 0.0),),
+        trained_as=frozen[1].name,
+    )
+    return [*rows, robot_only, *longer, *augmented, *pretrained, *frozen, zero_noise]
 
 
 def _vision(scale: SuiteScale) -> VisionSpec:
@@ -664,7 +674,13 @@ def over_seeds(runs: list[RunSpec], seeds: tuple[int, ...]) -> list[RunSpec]:
     return [
         dataclasses.replace(r, seeds=())
         if seed == 0
-        else dataclasses.replace(r, name=f"{r.name}_s{seed}", seed=seed, seeds=())
+        else dataclasses.replace(
+            r,
+            name=f"{r.name}_s{seed}",
+            seed=seed,
+            seeds=(),
+            trained_as=r.trained_as and f"{r.trained_as}_s{seed}",
+        )
         for seed in sorted({*seeds, *(s for r in runs for s in r.seeds)})
         for r in runs
         if seed in (r.seeds or seeds)
