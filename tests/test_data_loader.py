@@ -91,6 +91,27 @@ def test_actions_follow_the_robot_trajectory_clock(pair, tmp_path):
     assert end[C.ACTION_IS_PAD][1:].all() and not end[C.ACTION][:, :6].any()
 
 
+def test_trajectory_offsets_are_the_chunks_less_the_endpoint_and_feed_per_step_stats(pair):
+    """``trajectory_offsets`` is every item's chunk (as ``__getitem__`` builds it, strides and padding
+    included) less its trajectory state; training stores their per-step stats for ``endpoint_step``."""
+    robot, human = pair
+    td = TrajectoryDataset([robot, human], LoaderConfig(image_size=32, chunk_size=8, images=False))
+    offsets = td.trajectory_offsets()
+    assert offsets.shape == (len(td), 8, 3)
+    for i in (0, 39, 45, len(td) - 1):  # robot (stride 3 at 10 fps), its end (padded), human (stride 1)
+        s = td[i]
+        np.testing.assert_allclose(offsets[i], s[C.TRAJECTORY] - s[C.TRAJECTORY_STATE], atol=1e-6)
+    _, data = _training_loader(robot, [human], "model.trajectory_frame=endpoint_step")
+    stats = data.stats[C.TRAJECTORY_OFFSET]
+    chunk = data.dataset.trajectory_offsets()  # the training samples' (the tiny preset's chunk)
+    np.testing.assert_allclose(np.reshape(stats["std"], (-1, 3)), chunk.std(0), rtol=1e-6)
+    np.testing.assert_allclose(np.reshape(stats["mean"], (-1, 3)), chunk.mean(0), rtol=1e-6, atol=1e-9)
+    first, last = np.reshape(stats["std"], (-1, 3))[[0, -1]]
+    assert (first < last).all()  # a step ahead spans less than the chunk's end: why each has its own
+    _, plain = _training_loader(robot, [human])
+    assert C.TRAJECTORY_OFFSET not in plain.stats  # only the frame that uses them stores them
+
+
 def test_human_rows(pair):
     robot, human = pair
     cfg = LoaderConfig(image_size=32, chunk_size=8)

@@ -289,6 +289,32 @@ def test_an_endpoint_frame_trains_on_displacements_and_samples_world_points():
         _cfg("traj2action", "trajectory_frame=camera").validate()
 
 
+def test_an_endpoint_step_frame_normalises_each_steps_offset_by_its_own_stats():
+    """``trajectory_frame=endpoint_step``: token k is point k less the endpoint, less step k's mean offset,
+    over step k's std (``trajectory_offset``, (H, 3) flattened); an RTC prefix of L points uses the first
+    L steps; samples come back in the world frame; a checkpoint without the stats is refused."""
+    cfg = _cfg("traj2action", "trajectory_frame=endpoint_step")
+    stats = unit_stats(cfg)
+    h = cfg.chunk
+    mean = torch.linspace(0.0, 0.2, h * 3).view(h, 3)
+    std = torch.linspace(0.01, 0.1, h * 3).view(h, 3)
+    stats[C.TRAJECTORY_OFFSET] = {"mean": mean.flatten().tolist(), "std": std.flatten().tolist()}
+    torch.manual_seed(0)
+    policy = build_policy(cfg, stats)
+    batch = synthetic_batch(cfg, 3, human_rows=1)
+    points, start = batch[C.TRAJECTORY], batch[C.TRAJECTORY_STATE]
+    expected = (points - start[:, None] - mean) / std
+    target, _ = policy._trajectory_target(batch, 3, points.device)
+    torch.testing.assert_close(target[..., :3], expected)
+    torch.testing.assert_close(policy.trajectory_in(batch, points[:, :4]), expected[:, :4])  # a prefix
+    torch.testing.assert_close(policy.trajectory_out(batch, policy.trajectory_in(batch, points)), points)
+    out = policy.eval().sample(batch, noise=_noise(cfg, 3))
+    torch.testing.assert_close(policy.trajectory_in(batch, out["trajectory"]).shape, expected.shape)
+    del stats[C.TRAJECTORY_OFFSET]
+    with pytest.raises(InputError, match="stats have no 'trajectory_offset'"):
+        build_policy(cfg, stats)
+
+
 def test_stacked_expert_weights_are_reused_until_a_weight_changes():
     policy, cfg = _policy("traj2action")
     policy.eval()

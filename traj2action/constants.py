@@ -21,6 +21,9 @@ HAND_KEYPOINTS_3D = "observation.hand.keypoints_3d"
 TRAJECTORY = "trajectory"
 ACTION_IS_PAD = "action_is_pad"
 TRAJECTORY_IS_PAD = "trajectory_is_pad"
+# Stats of each chunk step's trajectory point less the current endpoint, (H, 3) flattened (the
+# ``endpoint_step`` trajectory frame).
+TRAJECTORY_OFFSET = "trajectory_offset"
 HAS_ACTION = "has_action"
 TASK = "task"
 # Real-time chunking: what a request carries about the previous chunk (ours; a stock openpi server ignores

@@ -129,6 +129,18 @@ class TrajectoryDataset(torch.utils.data.Dataset):
         w = np.where(human, human_ratio / max(nh, 1), (1 - human_ratio) / max(nr, 1))
         return w
 
+    def trajectory_offsets(self) -> np.ndarray:
+        """(N, H, 3) float64: every item's trajectory chunk less its trajectory state, as ``__getitem__``
+        builds the chunk (points past the episode end repeat its last), from the trajectory column alone."""
+        h, out = self.cfg.chunk_size, []
+        for ds, s in zip(self.datasets, self.strides, strict=True):
+            col = np.asarray(ds.column(C.TRAJECTORY_STATE), dtype=np.float64)
+            for a, b in ds.episode_bounds():
+                t = np.arange(int(b - a))
+                points = np.minimum(t[:, None] + s * np.arange(1, h + 1), len(t) - 1)  # (n, H)
+                out.append(col[a + points] - col[a + t][:, None])
+        return np.concatenate(out) if out else np.zeros((0, h, 3))
+
     def locate(self, i: int) -> tuple[int, int, int]:
         """item -> (dataset, episode, frame in episode)."""
         if not 0 <= i < len(self):

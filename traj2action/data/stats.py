@@ -133,6 +133,15 @@ def dataset_feature_stats(ds, key: str) -> dict[str, np.ndarray]:
     return feature_stats(ds.column(key))
 
 
+def trajectory_offset_stats(samples: Any) -> dict[str, list]:
+    """Stats of ``C.TRAJECTORY_OFFSET``: each chunk step's point less the current endpoint over every item
+    of ``samples`` (a :class:`~traj2action.data.loader.TrajectoryDataset`, human and robot frames pooled
+    like the trajectory's), (H, 3) flattened to H * 3 values a field."""
+    offsets = samples.trajectory_offsets()  # (N, H, 3)
+    key = C.TRAJECTORY_OFFSET
+    return to_json({key: feature_stats(offsets.reshape(len(offsets), -1))})[key]
+
+
 def compute_stats(datasets: Iterable[Any]) -> Stats:
     """Training stats over one or several :class:`~traj2action.data.Dataset` (pooling rules above)."""
     datasets = list(datasets)

@@ -550,7 +550,20 @@ def suite_plan(scale: SuiteScale) -> list[RunSpec]:
         eval_settings=(("plan_noise_scale", 0.0),),
         trained_as=frozen[1].name,
     )
-    return [*rows, robot_only, *longer, *augmented, *pretrained, *frozen, zero_noise]
+    # The frozen plan ahead with each chunk step's offset normalised by its own statistics
+    # (model.trajectory_frame=endpoint_step): the first points, the ones executed, no longer a tenth of the
+    # noise the flow starts from.
+    per_step = dataclasses.replace(
+        frozen[1],
+        name=f"{frozen[1].name}_step",
+        label=f"{frozen[1].label}_per_step_offsets",
+        overrides=tuple(
+            "model.trajectory_frame=endpoint_step" if o.startswith("model.trajectory_frame=") else o
+            for o in frozen[1].overrides
+        ),
+        seeds=(),
+    )
+    return [*rows, robot_only, *longer, *augmented, *pretrained, *frozen, zero_noise, per_step]
 
 
 def _vision(scale: SuiteScale) -> VisionSpec:

@@ -15,7 +15,7 @@ from traj2action.config import ConfigError, Registry, frozen
 
 Variant = C.Variant
 VARIANTS: tuple[str, ...] = C.VARIANTS
-TRAJECTORY_FRAMES = ("world", "endpoint")  # ModelConfig.trajectory_frame
+TRAJECTORY_FRAMES = ("world", "endpoint", "endpoint_step")  # ModelConfig.trajectory_frame
 
 
 @frozen
@@ -123,6 +123,10 @@ class ModelConfig:
     # The frame of the trajectory tokens: "world" (the paper: absolute points, mean-std normalised) or, a
     # study, "endpoint" (the points less the current endpoint, over the trajectory std): the frame the state
     # presets' environment state is in, so a plan need not add the absolute position to reach a target.
+    # "endpoint_step", a study: the same offsets, each chunk step k mean-std normalised by the offsets' own
+    # statistics at step k (pooled over human and robot frames, ``trajectory_offset`` in the checkpoint's
+    # stats): under the trajectory std the first points, the ones evaluation executes, span a tenth of the
+    # unit noise the flow starts from; here every step spans one, as each action delta does.
     # Samples are world-frame either way.
     trajectory_frame: str = "world"
     # Study, off by default: human rows also train the action expert, labelled as naive_cotrain labels them

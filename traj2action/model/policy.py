@@ -515,17 +515,27 @@ class Traj2ActionPolicy(nn.Module):
         ``observation.trajectory_state``) over the trajectory std."""
         if self.cfg.trajectory_frame == "world":
             return self._norm(C.TRAJECTORY, points)
-        _, std = self._stat(C.TRAJECTORY, points.device)
         start = _vector(observation, C.TRAJECTORY_STATE, 3, points.shape[0], points.device)
-        return (points.float() - start[:, None]) / std
+        mean, std = self._offset_stats(points.shape[1], points.device)
+        return (points.float() - start[:, None] - mean) / std
 
     def trajectory_out(self, observation: Mapping, x: Tensor) -> Tensor:
         """(B, L, 3) normalised trajectory tokens -> world-frame points (the inverse of :meth:`trajectory_in`)."""
         if self.cfg.trajectory_frame == "world":
             return self._unnorm(C.TRAJECTORY, x)
-        _, std = self._stat(C.TRAJECTORY, x.device)
         start = _vector(observation, C.TRAJECTORY_STATE, 3, x.shape[0], x.device)
-        return x.float() * std + start[:, None]
+        mean, std = self._offset_stats(x.shape[1], x.device)
+        return x.float() * std + mean + start[:, None]
+
+    def _offset_stats(self, length: int, dev: torch.device) -> tuple[Tensor, Tensor]:
+        """The mean and std that normalise the first ``length`` points' offsets from the endpoint: (3,) zero
+        and the trajectory std in the ``endpoint`` frame, (length, 3) each step's own in ``endpoint_step``
+        (a real-time chunking prefix covers the chunk's first steps)."""
+        if self.cfg.trajectory_frame == "endpoint":
+            _, std = self._stat(C.TRAJECTORY, dev)
+            return torch.zeros_like(std), std
+        mean, std = self._stat(C.TRAJECTORY_OFFSET, dev)
+        return mean.view(-1, 3)[:length], std.view(-1, 3)[:length]
 
     def executed_action(self, observation: Mapping, action: Tensor, trajectory: Tensor) -> Tensor:
         """(B, H, 7) the chunk to execute: ``action`` as sampled, or with ``cfg.plan_positions`` position
@@ -661,6 +671,8 @@ def required_stats(cfg: ModelConfig) -> dict[str, int]:
     if cfg.has_trajectory_expert:
         need[C.TRAJECTORY_STATE] = cfg.trajectory_dim
         need[C.TRAJECTORY] = cfg.trajectory_dim
+        if cfg.trajectory_frame == "endpoint_step":
+            need[C.TRAJECTORY_OFFSET] = cfg.chunk * cfg.trajectory_dim
     if cfg.environment_state_dim:
         need[C.ENVIRONMENT_STATE] = cfg.environment_state_dim
     return need

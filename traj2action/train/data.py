@@ -199,6 +199,7 @@ def build_training_data(
     """Open and check the datasets, compute the pooled stats, and build the sample mixture."""
     from traj2action.data import compute_stats
     from traj2action.data.loader import TrajectoryDataset
+    from traj2action.data.stats import trajectory_offset_stats
 
     robot_ds = [_open(p, cfg.data.cache_mb) for p in robot]
     human_ds = [_open(p, cfg.data.cache_mb) for p in human]
@@ -207,6 +208,8 @@ def build_training_data(
     samples = TrajectoryDataset(datasets, loader_config(cfg))
     pools = mixing_pools(cfg, samples)
     stats = compute_stats(datasets).to_dict()
+    if cfg.model.trajectory_frame == "endpoint_step":  # the offsets' own stats, step by step (ModelConfig)
+        stats[C.TRAJECTORY_OFFSET] = trajectory_offset_stats(samples)
     tasks = sorted({t for ds in datasets for t in ds.tasks})
     summary = {
         "datasets": [
