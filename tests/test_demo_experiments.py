@@ -151,13 +151,23 @@ def test_the_plan_suites_studies_are_the_papers_image_run_but_for_their_masks_or
     assert naive.overrides == (*plan["pwb_img_naive"].overrides, "model.freeze_vision=true")
     assert naive.vision == plan["pwb_img_baseline_pv"].vision and not naive.shared_with
     assert (naive.variant, naive.human) == (plan["pwb_img_naive"].variant, plan["pwb_img_naive"].human)
+    per_step = plan["pwb_img_traj_ahead_pvf_step"]  # the frozen plan ahead, each step's offset its own scale
+    frame = {"model.trajectory_frame=endpoint": "model.trajectory_frame=endpoint_step"}
+    ahead_pvf = plan["pwb_img_traj_ahead_pvf"]
+    assert per_step.overrides == tuple(frame.get(o, o) for o in ahead_pvf.overrides) != ahead_pvf.overrides
+    assert (per_step.vision, per_step.human, per_step.steps) == (
+        ahead_pvf.vision,
+        ahead_pvf.human,
+        ahead_pvf.steps,
+    )
     unseeded = {s.name: s for s in SUITES["plan"](SCALES["cpu"])}
-    assert {n for n, s in unseeded.items() if s.seeds} == {"pwb_img_baseline_pvf", "pwb_img_traj_ahead_pvf"}
-    # the question's pair: more seeds
+    # the question's pair: more seeds (and the pair's plan ahead scored with its plan from zero noise)
+    pair = {"pwb_img_baseline_pvf", "pwb_img_traj_ahead_pvf", "pwb_img_traj_ahead_pvf_ns0"}
+    assert {n for n, s in unseeded.items() if s.seeds} == pair
     assert unseeded["pwb_img_baseline_pvf"].seeds == SCALES["cpu"].pair_seeds
     extra = len(SCALES["cpu"].pair_seeds) - len(SCALES["cpu"].seeds)
-    assert extra >= 2 and len(plan) == 22
-    assert len(suite_runs("plan", "cpu")) == 22 * len(SCALES["cpu"].seeds) + 2 * extra
+    assert extra >= 2 and len(plan) == 24
+    assert len(suite_runs("plan", "cpu")) == 24 * len(SCALES["cpu"].seeds) + 3 * extra
 
 
 def test_the_pretrained_vision_rows_start_from_one_tower(tmp_path):
@@ -333,7 +343,9 @@ def test_a_sections_scale_line_names_what_each_task_trains_on():
     assert line.startswith("PTT `sim-state` 40 robot + 0/120 human demos, 1,500 steps;")
     blue = len(blue_tray_configs())  # the runs score on the blue-tray configurations only
     assert "PWB" not in line and line.endswith(f"; {blue} trials per run; training seeds 0, 1, 2")
-    pair = "(0, 1, 2, 3, 4 for `pwb_img_baseline_pvf`, `pwb_img_traj_ahead_pvf`)"  # runs of their own seeds
+    pair = (
+        "(0, 1, 2, 3, 4 for `pwb_img_baseline_pvf`, `pwb_img_traj_ahead_pvf`, `pwb_img_traj_ahead_pvf_ns0`)"
+    )
     assert scale_summary(suite_runs("plan", "cpu")).endswith(f"training seeds 0, 1, 2 {pair}")
     main = scale_summary(suite_runs("main", "cpu"))
     assert "PWB `sim-state` 5 robot + 0/120 human demos, 1,500 steps" in main
