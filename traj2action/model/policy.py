@@ -512,7 +512,8 @@ class Traj2ActionPolicy(nn.Module):
     def trajectory_in(self, observation: Mapping, points: Tensor) -> Tensor:
         """(B, L, 3) world-frame points -> the trajectory tokens' normalised units: mean-std in the world
         frame, or with ``cfg.trajectory_frame == "endpoint"`` the points less the current endpoint (the raw
-        ``observation.trajectory_state``) over the trajectory std."""
+        ``observation.trajectory_state``) over the trajectory std; ``"endpoint_step"``: those offsets
+        mean-std normalised step by step (:meth:`_offset_stats`)."""
         if self.cfg.trajectory_frame == "world":
             return self._norm(C.TRAJECTORY, points)
         start = _vector(observation, C.TRAJECTORY_STATE, 3, points.shape[0], points.device)
