@@ -308,8 +308,9 @@ def test_an_endpoint_step_frame_normalises_each_steps_offset_by_its_own_stats():
     torch.testing.assert_close(target[..., :3], expected)
     torch.testing.assert_close(policy.trajectory_in(batch, points[:, :4]), expected[:, :4])  # a prefix
     torch.testing.assert_close(policy.trajectory_out(batch, policy.trajectory_in(batch, points)), points)
-    out = policy.eval().sample(batch, noise=_noise(cfg, 3))
-    torch.testing.assert_close(policy.trajectory_in(batch, out["trajectory"]).shape, expected.shape)
+    moved = {**batch, C.TRAJECTORY_STATE: start + 0.5}  # the same tokens mean points 0.5 m further
+    torch.testing.assert_close(policy.trajectory_out(moved, expected), points + 0.5)
+    assert policy.eval().sample(batch, noise=_noise(cfg, 3))["trajectory"].shape == points.shape
     del stats[C.TRAJECTORY_OFFSET]
     with pytest.raises(InputError, match="stats have no 'trajectory_offset'"):
         build_policy(cfg, stats)
