@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import shutil
 
 import pytest
 
@@ -227,6 +228,7 @@ def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoi
     specs = suite_runs("scaling", "tiny")
     (end,) = suite_recorded_rows("scaling", tmp_path / "b" / "scaling", md, specs)[0].values()
     assert (end["run"], end["label"], end["human_demos"]) == ("ptt_traj_robot", "human_0", 0)
+    shutil.copytree(md.parent, tmp_path / "copy")  # for the report below, before main's record changes
     # A recorded row whose run the owner has since changed is not shown.
     record = tmp_path / "docs" / "results" / "main.json"
     saved = json.loads(record.read_text())
@@ -234,6 +236,17 @@ def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoi
         r["spec"]["steps"] = 999
     record.write_text(json.dumps(saved))
     assert suite_recorded_rows("scaling", tmp_path / "b" / "scaling", md, specs)[0] == {}
+    # A report trains nothing and writes the section from the recorded rows, the shared ones included.
+    md = tmp_path / "copy" / "results.md"
+    md.write_text(md.read_text() + "<!-- experiment:scaling -->\nstale\n<!-- /experiment:scaling -->\n")
+    report = run_suite("scaling", tmp_path / "c", "tiny", results_md=md, progress=False, train=False)
+    assert [r["run"] for r in report["rows"]] == ["ptt_traj_robot"] and not (tmp_path / "c" / "main").exists()
+    section = md.read_text().split("<!-- experiment:scaling -->")[1]
+    assert "stale" not in section and f"1 of the suite's {len(specs)} runs are recorded" in section
+    with pytest.raises(RunError, match="no run of 'fidelity' is recorded"):
+        run_suite("fidelity", tmp_path / "c", "tiny", results_md=md, progress=False, train=False)
+    with pytest.raises(ValueError, match="only names runs to train"):
+        run_suite("scaling", tmp_path / "c", "tiny", only=["ptt_traj_robot"], results_md=md, train=False)
 
 
 def test_a_scales_human_reach_reaches_its_human_data_only():

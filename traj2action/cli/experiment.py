@@ -4,7 +4,8 @@ Suites: select (choose the scale on validation configurations), main, scaling, s
 zero-shot, fidelity, plan (does the plan reach the actions: PWB from images), plan-val (plan's runs on the
 validation configurations). Finished runs are skipped
 and unfinished ones resumed, so a suite can be completed over several sittings; ``--only`` runs a
-subset, ``--list`` shows the runs with their recorded scores, ``--missing`` names those not yet recorded.
+subset, ``--list`` shows the runs with their recorded scores, ``--missing`` names those not yet recorded,
+``--report`` rewrites the results and docs section from the recorded rows without training.
 The docs section is made from the rows recorded in ``docs/results/NAME.json`` and this call's: a part run
 with ``--only`` adds its rows to those of earlier parts (rows whose run changed are retired).
 ``--workers N`` (a local Ray) or ``--address`` (a cluster) runs the independent runs in parallel, each
@@ -44,6 +45,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--missing",
         action="store_true",
         help="print the names of the runs with no recorded row, one a line (for --only), and exit",
+    )
+    p.add_argument(
+        "--report",
+        action="store_true",
+        help="train nothing: rewrite the suite's results, plot and docs section from its recorded rows",
     )
     p.add_argument("--no-progress", action="store_true")
     add_engine_arguments(p, "run", default="serial")
@@ -86,6 +92,7 @@ def _run(args: argparse.Namespace) -> int:
         results_md=None if args.no_docs else args.results_md,
         progress=not args.no_progress,
         engine=engine_config(args),
+        train=not args.report,
     )
     print((args.out / args.name / "table.md").read_text())
     print(

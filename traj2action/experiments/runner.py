@@ -576,14 +576,19 @@ def run_suite(
     results_md: Path | None = None,
     progress: bool = True,
     engine: EngineConfig | None = None,
+    train: bool = True,
 ) -> dict[str, Any]:
     """Train and evaluate the suite's runs (skipping finished ones), then write its results, table, plot
     and docs section. ``engine``: where the runs go (``traj2action.parallel``; default: one after another
     in this process). The rows of this call join those that still match the suite in the output folder's
     ``results.json`` (a suite run in parts, ``--only``) and, with ``results_md``, in the record beside it
-    (``docs/results/<suite>.json``); the tables show them all."""
+    (``docs/results/<suite>.json``); the tables show them all. ``train=False`` runs nothing and writes
+    them from the recorded rows alone (a section made current after its suite changed, or from the rows
+    of the runs it shares with another suite)."""
     every: list[RunSpec] = suite_runs(suite, scale)
-    specs = every
+    specs = every if train else []
+    if only and not train:
+        raise ValueError("only names runs to train; without training every recorded row is shown")
     if only:
         unknown = sorted(set(only) - {s.name for s in every})
         if unknown:
@@ -599,6 +604,8 @@ def run_suite(
     with locked(out.parent, *([] if results_md is None else [Path(results_md).parent])):
         recorded, unnamed = suite_recorded_rows(suite, out, results_md, every)
         rows = [fresh.get(s.name) or recorded[s.name] for s in every if s.name in fresh or s.name in recorded]
+        if not rows:
+            raise RunError(f"no run of {suite!r} is recorded yet: run it (or a part, --only) first")
         others = {"other_rows": list(unnamed.values())} if unnamed else {}
         shown = compared_cells(rows)
         result = {
