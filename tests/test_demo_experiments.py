@@ -245,7 +245,7 @@ def test_a_suite_shows_the_shared_runs_its_owner_recorded_without_their_checkpoi
     assert "stale" not in section and f"1 of the suite's {len(specs)} runs are recorded" in section
     with pytest.raises(RunError, match="no run of 'fidelity' is recorded"):
         run_suite("fidelity", tmp_path / "c", "tiny", results_md=md, progress=False, train=False)
-    with pytest.raises(ValueError, match="only names runs to train"):
+    with pytest.raises(ValueError, match="--only names runs to train"):
         run_suite("scaling", tmp_path / "c", "tiny", only=["ptt_traj_robot"], results_md=md, train=False)
 
 

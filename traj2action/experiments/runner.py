@@ -588,7 +588,7 @@ def run_suite(
     every: list[RunSpec] = suite_runs(suite, scale)
     specs = every if train else []
     if only and not train:
-        raise ValueError("only names runs to train; without training every recorded row is shown")
+        raise ValueError("--only names runs to train, and --report trains none: it shows every recorded row")
     if only:
         unknown = sorted(set(only) - {s.name for s in every})
         if unknown:
